@@ -1,0 +1,20 @@
+"""fabdsl: a modeling language for Factorized Asymptotic Bayesian Policy Search on POMDPs.
+
+Declare a model (states, spaces, families, reward, discount) with the names exported here,
+then fit it with `fit` or the ``fabdsl`` command line.
+"""
+
+from .errors import DataError, FabdslError, ModelError
+from .language.constraints import positive, real, simplex, unit_interval
+from .language.dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from .language.families import Categorical, Family, Free, Laplace, Normal, free
+from .language.model import Model, States, Weights
+from .language.spaces import Discrete, Real
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Categorical", "DataError", "Discrete", "FabdslError", "Family", "FixedInitial", "Free",
+    "Laplace", "Learned", "Model", "ModelError", "NearestRank", "Normal", "Real", "States",
+    "Tabular", "Uniform", "Weights", "free", "positive", "real", "simplex", "unit_interval",
+]

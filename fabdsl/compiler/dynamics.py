@@ -1,0 +1,266 @@
+"""Numeric transition families and initial distributions, bound to a data set.
+
+Each exposes what the engine needs and nothing family-specific leaks out:
+``matrices`` (transition probabilities for a block of steps), ``accumulate`` (expected
+counts from pairwise posteriors), ``mstep``, ``expected_loglik``, the free-parameter
+counts (per from-state and global) and ``restrict`` (pruning states).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sympy as sp
+
+from ..errors import ModelError
+from ..language.dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from .symbolic import broadcast, lambdify
+
+TINY = 1e-300
+
+
+def _normalise_rows(counts: np.ndarray) -> np.ndarray:
+    """Closed-form simplex MLE: argmax_p sum_j c_j log p_j is c / sum c (uniform if empty)."""
+    total = counts.sum(axis=-1, keepdims=True)
+    K = counts.shape[-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        probs = np.where(total > 0, counts / np.where(total > 0, total, 1), 1.0 / K)
+    return probs
+
+
+def _xlogy_sum(counts: np.ndarray, probs: np.ndarray) -> float:
+    return float(np.sum(np.where(counts > 0, counts * np.log(np.maximum(probs, TINY)), 0.0)))
+
+
+def nearest_ranks(values: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Rank of each state value by distance to `target` (..., K'): (..., K', K).
+
+    Ties go to the smaller value, whatever order the states are stored in.
+    """
+    K = len(values)
+    order = np.argsort(values, kind="stable")
+    dist = np.abs(values[order] - target[..., None])
+    idx = np.argsort(dist, axis=-1, kind="stable")
+    ranks_sorted = np.empty_like(idx)
+    np.put_along_axis(ranks_sorted, idx, np.broadcast_to(np.arange(K), idx.shape), axis=-1)
+    ranks = np.empty_like(ranks_sorted)
+    ranks[..., order] = ranks_sorted
+    return ranks.astype(np.int8 if K < 127 else np.int32)
+
+
+class TabularTransition:
+    """One row per from-state (and per discrete previous action with ``by_action``)."""
+
+    def __init__(self, spec: Tabular, prev_actions: np.ndarray | None, n_actions: int | None,
+                 departures: float):
+        self.spec = spec
+        self.by_action = spec.by_action
+        self.prev_actions = prev_actions  # (n, T) int, action at t-1 for step t (col 0 unused)
+        self.n_actions = n_actions if spec.by_action else 1
+        self.departures = departures
+
+    def describe(self) -> str:
+        return self.spec.describe()
+
+    def count_expr(self, K: sp.Symbol) -> tuple[sp.Expr, sp.Expr]:
+        """(per from-state, global) free-parameter counts."""
+        return self.n_actions * (K - 1), sp.Integer(0)
+
+    def n_free_per_state(self, K: int) -> int:
+        return self.n_actions * (K - 1)
+
+    def global_groups(self, K: int) -> list[tuple[int, float]]:
+        return []
+
+    def init_params(self, K: int, values: np.ndarray) -> dict:
+        probs = np.full((self.n_actions, K, K), 1.0 / K)
+        return {"probs": probs}
+
+    def matrices(self, params, values, t0: int, t1: int) -> np.ndarray:
+        """p(s_t = j | s_{t-1} = i) for t in [t0, t1): (n or 1, t1 - t0 or 1, K, K)."""
+        probs = params["probs"]
+        if not self.by_action:
+            return probs[0][None, None]
+        return probs[self.prev_actions[:, t0:t1]]
+
+    def new_stats(self, K: int) -> np.ndarray:
+        return np.zeros((self.n_actions, K, K))
+
+    def accumulate(self, stats, t0, t1, xi) -> None:
+        """Add expected transition counts; xi is (n, t1 - t0, K, K)."""
+        if not self.by_action:
+            stats[0] += xi.sum(axis=(0, 1))
+            return
+        acts = self.prev_actions[:, t0:t1]
+        for a in range(self.n_actions):
+            stats[a] += xi[acts == a].sum(axis=0)
+
+    def mstep(self, stats, values) -> dict:
+        return {"probs": _normalise_rows(stats)}
+
+    def expected_loglik(self, stats, params) -> float:
+        return _xlogy_sum(stats, params["probs"])
+
+    def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
+        """(n, K): distribution of the next state given each row's state index and action."""
+        table = params["probs"]
+        a = prev_action[:, 0].astype(np.int64) if self.by_action else np.zeros(len(prev_state), int)
+        return table[a, prev_state]
+
+    def restrict(self, params, keep) -> dict:
+        probs = params["probs"][:, keep][:, :, keep]
+        return {"probs": _normalise_rows(probs)}
+
+    def to_json(self, params) -> dict:
+        probs = params["probs"]
+        return {"family": "tabular", "by_action": self.by_action,
+                "probs": (probs if self.by_action else probs[0]).tolist()}
+
+    def from_json(self, obj, K) -> dict:
+        probs = np.asarray(obj["probs"], dtype=float)
+        if not self.by_action:
+            probs = probs[None]
+        if probs.shape != (self.n_actions, K, K):
+            raise ValueError(f"transition probs need shape {(self.n_actions, K, K)[1 - self.by_action:]}")
+        return {"probs": probs}
+
+
+class NearestRankTransition:
+    """p(s | s', a') = lambda_j, s the j-th nearest state value to target(v_{s'}, a')."""
+
+    def __init__(self, spec: NearestRank, state: sp.Symbol, action_symbols, prev_actions,
+                 lengths: np.ndarray, where: str):
+        self.spec = spec
+        target = sp.sympify(spec.target)
+        allowed = {state, *action_symbols}
+        extra = target.free_symbols - allowed
+        if extra:
+            raise ModelError(
+                f"{where}: NearestRank(target={target}) may use only the state value {state} "
+                f"and the action {', '.join(map(str, action_symbols))}; it uses "
+                f"{sorted(map(str, extra))}"
+            )
+        self._target = lambdify([state, *action_symbols], target)
+        self.prev_actions = prev_actions  # (n, T, width): action at t-1 stored at column t
+        self.departures = float(np.sum(np.maximum(lengths - 1, 0)))
+        self._ranks_for = None
+        self._ranks = None
+
+    def describe(self) -> str:
+        return self.spec.describe()
+
+    def count_expr(self, K):
+        return sp.Integer(0), K - 1
+
+    def n_free_per_state(self, K: int) -> int:
+        return 0
+
+    def global_groups(self, K: int) -> list[tuple[int, float]]:
+        return [(K - 1, self.departures)]
+
+    def init_params(self, K, values) -> dict:
+        return {"probs": np.full(K, 1.0 / K)}
+
+    def ranks(self, values: np.ndarray) -> np.ndarray:
+        """rank[i, t, k', k]: how near state k is to the target from k' at step t (0 = nearest)."""
+        key = tuple(values.tolist())
+        if self._ranks_for != key:
+            self._ranks = self._ranks_from(values, self.prev_actions)
+            self._ranks_for = key
+        return self._ranks
+
+    def _ranks_from(self, values, actions):
+        """Ranks for actions of shape (..., width): (..., K', K)."""
+        acts = [actions[..., j, None] for j in range(actions.shape[-1])]
+        shape = actions.shape[:-1] + (len(values),)
+        target = broadcast(self._target(values, *acts), shape)
+        return nearest_ranks(values, target)
+
+    def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
+        """(n, K): distribution of the next state given each row's state index and action."""
+        ranks = self._ranks_from(values, prev_action)  # (n, K', K)
+        rows = ranks[np.arange(len(prev_state)), prev_state]
+        return params["probs"][rows]
+
+    def matrices(self, params, values, t0, t1):
+        return params["probs"][self.ranks(values)[:, t0:t1]]
+
+    def new_stats(self, K):
+        return np.zeros(K)
+
+    def accumulate(self, stats, t0, t1, xi):
+        """Expected counts per rank; the ranks are those of the last `matrices` call."""
+        ranks = self._ranks[:, t0:t1]
+        stats += np.bincount(ranks.ravel(), weights=xi.ravel(), minlength=len(stats))
+
+    def mstep(self, stats, values):
+        return {"probs": _normalise_rows(stats)}
+
+    def expected_loglik(self, stats, params):
+        return _xlogy_sum(stats, params["probs"])
+
+    def restrict(self, params, keep):
+        probs = params["probs"][: len(keep)]
+        return {"probs": _normalise_rows(probs)}
+
+    def to_json(self, params):
+        return {"family": "nearest-rank", "target": str(self.spec.target),
+                "probs": params["probs"].tolist()}
+
+    def from_json(self, obj, K):
+        probs = np.asarray(obj["probs"], dtype=float)
+        if probs.shape != (K,):
+            raise ValueError(f"nearest-rank probs need {K} entries, got {probs.shape}")
+        return {"probs": probs}
+
+
+class InitialDistribution:
+    """p0 over the surviving states: uniform, fixed (renormalised) or learned."""
+
+    def __init__(self, spec, n_max: int, n_sequences: int, where: str):
+        self.spec = spec
+        self.learned = isinstance(spec, Learned)
+        self.n_sequences = n_sequences
+        if isinstance(spec, FixedInitial):
+            probs = np.asarray(spec.probs, dtype=float)
+            if probs.shape != (n_max,) or np.any(probs < 0) or not probs.sum() > 0:
+                raise ModelError(
+                    f"{where}: FixedInitial needs {n_max} non-negative probabilities, one per "
+                    f"state, got {spec.probs}"
+                )
+            self.fixed = probs / probs.sum()
+        elif not isinstance(spec, (Uniform, Learned)):
+            raise ModelError(f"{where}: unknown initial distribution {spec!r}")
+
+    def describe(self) -> str:
+        return self.spec.describe()
+
+    def count_expr(self, K):
+        return K - 1 if self.learned else sp.Integer(0)
+
+    def global_groups(self, K):
+        return [(K - 1, float(self.n_sequences))] if self.learned else []
+
+    def init_params(self, K, states):
+        if isinstance(self.spec, FixedInitial):
+            return {"probs": _normalise_rows(self.fixed[states])}
+        return {"probs": np.full(K, 1.0 / K)}
+
+    def mstep(self, q_first, params):
+        if not self.learned:
+            return params
+        return {"probs": _normalise_rows(q_first.sum(axis=0))}
+
+    def log_probs(self, params):
+        return np.log(np.maximum(params["probs"], TINY))
+
+    def restrict(self, params, keep):
+        return {"probs": _normalise_rows(params["probs"][keep])}
+
+    def to_json(self, params):
+        return {"family": self.describe(), "probs": params["probs"].tolist()}
+
+    def from_json(self, obj, K):
+        probs = np.asarray(obj["probs"], dtype=float)
+        if probs.shape != (K,):
+            raise ValueError(f"initial probs need {K} entries, got {probs.shape}")
+        return {"probs": probs / probs.sum()}

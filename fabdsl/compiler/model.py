@@ -1,0 +1,268 @@
+"""Compile a `Model` declaration, and bind the compiled model to a data set.
+
+`compile_model` checks the declaration and derives everything that does not depend on the
+data; `CompiledModel.bind` returns the `BoundModel` the engine iterates on: emission
+components, a transition family, an initial distribution and step rewards, each exposing
+only the engine's generic hooks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import sympy as sp
+
+from ..errors import ModelError
+from ..io.data import Dataset
+from ..language.dynamics import NearestRank, Tabular
+from ..language.model import Model
+from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
+from .family import K_SYMBOL, CompiledFamily
+from .symbolic import broadcast, lambdify
+
+
+class CompiledModel:
+    """A checked declaration with its compiled families."""
+
+    def __init__(self, model: Model, where: str = "model", source: str | None = None):
+        self.declaration = model
+        self.where = where
+        self.name = model.name
+        self.values = model.states.value_array()
+        self.n_max = model.states.max
+        self.discount = float(model.discount)
+        self.weights = model.weights
+        self.source_hash = hashlib.sha256((source or repr(model)).encode()).hexdigest()
+        obs = model.variables.get("observation")
+        act = model.variables.get("action")
+        if obs is None:
+            raise ModelError(f"{where}: model {model.name!r} declares no observation space")
+        if obs.family is None:
+            raise ModelError(
+                f"{where}: model {model.name!r} declares no observation family "
+                f"(model.observe(o, fd.Normal(...)))"
+            )
+        if act is not None and act.family is None:
+            raise ModelError(
+                f"{where}: model {model.name!r} declares an action space but no policy "
+                f"(model.act(a, fd.Normal(...)))"
+            )
+        self.observation = CompiledFamily(obs.family, obs, model.state, f"{where}: observation")
+        self.policy = (CompiledFamily(act.family, act, model.state, f"{where}: policy")
+                       if act is not None else None)
+        for fam in self.families:
+            fam.check_fixed(self.values)
+        self._check_transition(act)
+        self.reward_kind, self._reward_fn, self.reward_uses_state = self._compile_reward(obs, act)
+
+    @property
+    def families(self) -> list[CompiledFamily]:
+        return [f for f in (self.observation, self.policy) if f is not None]
+
+    def _check_transition(self, act):
+        spec = self.declaration.transition_spec
+        if isinstance(spec, Tabular) and spec.by_action and (act is None or not act.space.discrete):
+            raise ModelError(
+                f"{self.where}: Tabular(by_action=True) needs a discrete action space"
+            )
+        if isinstance(spec, NearestRank) and act is None:
+            raise ModelError(f"{self.where}: NearestRank needs an action space")
+
+    def _compile_reward(self, obs, act):
+        spec = self.declaration.reward_spec
+        if spec is None:
+            return "none", None, False
+        if spec == "recorded":
+            return "recorded", None, False
+        s = self.declaration.state
+        symbols = [s, *(act.symbols if act else ()), *obs.symbols]
+        extra = spec.free_symbols - set(symbols)
+        if extra:
+            raise ModelError(
+                f"{self.where}: the reward {spec} uses unknown symbols {sorted(map(str, extra))}; "
+                f"it may use the state value, the action and the observation"
+            )
+        return "expression", lambdify(symbols, spec), s in spec.free_symbols
+
+    def counts(self) -> dict:
+        """Free-parameter counts as sympy expressions of K (per state and global)."""
+        trans = self._transition_for(None)
+        per_state_trans, global_trans = trans.count_expr(K_SYMBOL)
+        init = InitialDistribution(self.declaration.initial_distribution, self.n_max, 1, self.where)
+        out = {"observation": self.observation.count, "transition": per_state_trans,
+               "global transition": global_trans, "global initial": init.count_expr(K_SYMBOL)}
+        if self.policy is not None:
+            out["policy"] = self.policy.count
+        return out
+
+    def _transition_for(self, data: Dataset | None):
+        spec = self.declaration.transition_spec
+        act = self.declaration.variables.get("action")
+        if isinstance(spec, NearestRank):
+            if data is None:
+                shape = (1, 1, act.space.width)
+                prev, lengths = np.zeros(shape), np.ones(1, dtype=int)
+            else:
+                prev, lengths = _previous(data.actions), data.lengths
+            return NearestRankTransition(spec, self.declaration.state, act.symbols, prev,
+                                         lengths, self.where)
+        prev, n_actions = None, None
+        if spec.by_action:
+            n_actions = act.space.n
+            if data is not None:
+                prev = _previous(data.actions)[..., 0].astype(np.int64)
+        deps = 0.0 if data is None else float(np.sum(data.lengths - 1))
+        return TabularTransition(spec, prev, n_actions, deps)
+
+    def bind(self, data: Dataset) -> BoundModel:
+        return BoundModel(self, data)
+
+    def describe(self) -> str:
+        """What `fabdsl check` prints."""
+        d = self.declaration
+        lines = [f"model {self.name!r}: at most {self.n_max} states, values "
+                 f"{', '.join(f'{v:g}' for v in self.values)}; discount {self.discount:g}; "
+                 f"weights {self.weights.transform}/{self.weights.normalise}"]
+        for fam in self.families:
+            lines.append(f"{fam.role}: {fam.family!r} on {fam.variable.space.describe()}")
+            lines.append(f"  log-density: {fam.expr}")
+            lines.append(f"  free parameters per state: {fam.describe_count()}")
+            lines.append(f"  M-step: {fam.mstep_kind}")
+            if fam.mstep is not None and fam.mstep.kind == "closed-form":
+                for h, S in zip(fam.mstep.stats, fam.mstep.S, strict=True):
+                    lines.append(f"    statistic {S} = sum w * ({h})")
+                names = [str(sym) for sym in fam.param_symbols]
+                for r, root in enumerate(fam.mstep.roots):
+                    sol = "; ".join(f"{n} = {v}" for n, v in zip(names, root, strict=True))
+                    lines.append(f"    root {r + 1}: {sol}")
+            elif fam.mstep is not None:
+                lines.append(f"    ({fam.mstep.reason}; L-BFGS with the sympy gradient)")
+        counts = self.counts()
+        lines.append(f"transition: {d.transition_spec.describe()}: per from-state "
+                     f"{counts['transition']}, global {counts['global transition']}")
+        lines.append(f"initial: {d.initial_distribution.describe()}: global "
+                     f"{counts['global initial']}")
+        reward = d.reward_spec
+        lines.append(f"reward: {reward if reward is not None else 'none (all weights 1)'}")
+        return "\n".join(lines)
+
+
+def _previous(actions: np.ndarray) -> np.ndarray:
+    """Action at t-1 stored at column t (column 0 is never used)."""
+    prev = np.zeros_like(actions)
+    prev[:, 1:] = actions[:, :-1]
+    return prev
+
+
+class BoundEmission:
+    """One family's term of the per-step emission, on its data column."""
+
+    def __init__(self, fam: CompiledFamily, x: np.ndarray, mask: np.ndarray, weighted: bool):
+        self.fam = fam
+        self.role = fam.role
+        self.weighted = weighted
+        self.observed = mask & ~np.isnan(x).any(axis=-1)
+        self.x = x[self.observed]
+        spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
+        spread = np.where(spread > 0, spread, 1.0)
+        if fam.width != x.shape[-1]:  # non-elementwise family on a scalar column
+            spread = spread[:1]
+        self.floor = 1e-3 * spread
+
+    def n_free(self) -> int:
+        return int(self.fam.count)
+
+    def log_density(self, params, values) -> np.ndarray:
+        """(n, T, K), zero where the step is padding or the value is missing."""
+        n, T = self.observed.shape
+        out = np.zeros((n, T, len(values)))
+        out[self.observed] = self.fam.log_density(self.x, values, params)
+        return out
+
+    def mstep(self, weights, values, previous) -> dict:
+        w = weights[self.observed]
+        if previous is None:
+            previous = self.fam.initial_params(self.x, w, self.floor)
+        return self.fam.fit(self.x, w, values, previous, self.floor)
+
+    @staticmethod
+    def restrict(params, keep) -> dict:
+        return {k: v[keep] for k, v in params.items()}
+
+
+class BoundModel:
+    """A compiled model on one data set: the pieces the engine iterates on."""
+
+    def __init__(self, compiled: CompiledModel, data: Dataset):
+        self.compiled = compiled
+        self.data = data
+        self.values = compiled.values
+        self.lengths = data.lengths
+        self.mask = data.mask
+        emissions = [BoundEmission(compiled.observation, data.observations, self.mask, False)]
+        if compiled.policy is not None:
+            emissions.append(BoundEmission(compiled.policy, data.actions, self.mask, True))
+        self.emissions = emissions
+        self.transition = compiled._transition_for(data)
+        self.initial = InitialDistribution(compiled.declaration.initial_distribution,
+                                           compiled.n_max, data.n_sequences, compiled.where)
+        self.discount = compiled.discount
+        self.weight_options = compiled.weights
+        self._fixed_rewards = self._rewards_without_state()
+
+    @property
+    def has_policy(self) -> bool:
+        return self.compiled.policy is not None
+
+    @property
+    def reward_depends_on_state(self) -> bool:
+        return self.compiled.reward_uses_state
+
+    @property
+    def has_reward(self) -> bool:
+        return self.compiled.reward_kind != "none"
+
+    def _reward_args(self, values):
+        data = self.data
+        n, T = self.mask.shape
+        args = [values[None, None, :]]
+        if data.actions is not None:
+            args += [data.actions[:, :, j, None] for j in range(data.actions.shape[2])]
+        obs = np.nan_to_num(data.observations)
+        args += [obs[:, :, j, None] for j in range(obs.shape[2])]
+        return args, (n, T, len(values))
+
+    def _rewards_without_state(self):
+        kind = self.compiled.reward_kind
+        if kind == "recorded":
+            return self.data.rewards
+        if kind == "expression" and not self.compiled.reward_uses_state:
+            args, shape = self._reward_args(self.values[:1])
+            return broadcast(self.compiled._reward_fn(*args), shape)[..., 0] * self.mask
+        return None
+
+    def step_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """(n, T) reward per step: recorded, or the expected reward under the posterior q."""
+        if self._fixed_rewards is not None or not self.has_reward:
+            return self._fixed_rewards
+        args, shape = self._reward_args(values)
+        table = broadcast(self.compiled._reward_fn(*args), shape)
+        return np.sum(q * table, axis=-1) * self.mask
+
+    def state_rewards(self, values: np.ndarray) -> np.ndarray | None:
+        """(n, T, K) reward of each state at each step, for expression rewards."""
+        if self.compiled.reward_kind != "expression":
+            return None
+        args, shape = self._reward_args(values)
+        return broadcast(self.compiled._reward_fn(*args), shape) * self.mask[..., None]
+
+
+def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:
+    """Compile a declaration; errors are `ModelError` naming `where`."""
+    if not isinstance(model, Model):
+        raise ModelError(f"{where}: expected an fd.Model, got {type(model).__name__}")
+    return CompiledModel(model, where, source)
+
+
+__all__ = ["CompiledModel", "BoundModel", "compile_model", "sp"]

@@ -1,0 +1,175 @@
+"""Weighted maximum-likelihood M-steps, derived from a family's sympy log-density.
+
+Closed form: the log-density splits into sum_m g_m(theta) h_m(x); the weighted objective is
+then sum_m g_m(theta) S_m with S_m = sum_n w_n h_m(x_n), and the stationary equations (with
+a Lagrange multiplier per simplex) are solved once, at compile time, in terms of the S_m.
+At run time every root is evaluated; per state the feasible root with the highest
+objective wins. Numerical: L-BFGS in unconstrained coordinates, gradient by sympy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sympy as sp
+from scipy.optimize import minimize
+
+from ..language.constraints import simplex
+from .symbolic import NoClosedForm, broadcast, lambdify, split_statistics
+
+
+def derive_closed_form(expr: sp.Expr, free) -> tuple:
+    """Solve the weighted stationary equations; returns ``(stats, S, objective, roots)``.
+
+    Raises `NoClosedForm` with the reason when no usable root exists.
+    """
+    symbols = [sym for p in free for sym in p.symbols]
+    stats, coefs = split_statistics(expr, symbols)
+    S = sp.symbols(f"S0:{len(stats)}", real=True)
+    objective = sum((g * Sm for g, Sm in zip(coefs, S, strict=True)), sp.Integer(0))
+    equations, unknowns = [], list(symbols)
+    for p in free:
+        if p.constraint is simplex:
+            mu = sp.Dummy(f"mu_{p.name}")
+            equations += [sp.diff(objective, sym) - mu for sym in p.symbols]
+            equations.append(sum(p.symbols) - 1)
+            unknowns.append(mu)
+        else:
+            equations += [sp.diff(objective, sym) for sym in p.symbols]
+    try:
+        solutions = sp.solve(equations, unknowns, dict=True)
+    except (NotImplementedError, ValueError) as exc:
+        raise NoClosedForm(f"sympy could not solve the stationary equations: {exc}") from None
+    roots = []
+    for sol in solutions:
+        if not all(sym in sol for sym in symbols):
+            continue
+        values = [sp.simplify(sol[sym]) for sym in symbols]
+        if any(v.free_symbols & set(symbols) for v in values):
+            continue
+        roots.append(tuple(values))
+    if not roots:
+        raise NoClosedForm("the stationary equations have no explicit root")
+    return stats, S, objective, roots
+
+
+class ClosedFormMStep:
+    """Evaluate the solved roots from weighted sufficient statistics."""
+
+    kind = "closed-form"
+
+    def __init__(self, fam, stats, S, objective, roots):
+        self.fam = fam
+        self.stats, self.S, self.objective, self.roots = stats, S, objective, roots
+        x, s = fam.x, fam.s
+        self._stat_fns = [(lambdify([x, s], h), s in h.free_symbols) for h in stats]
+        self._root_fns = [lambdify([*S, s], list(root)) for root in roots]
+        self._objective_fn = lambdify([*S, s, *fam.param_symbols], objective)
+
+    def statistics(self, x, weights, values):
+        """S_m = sum_n weights[n, k] h_m(x_n, v_k), each (K, width)."""
+        N, K = weights.shape
+        width = x.shape[1]
+        out = []
+        for fn, uses_state in self._stat_fns:
+            if uses_state:
+                h = broadcast(fn(x[:, None, :], values[None, :, None]), (N, K, width))
+                out.append(np.einsum("nkw,nk->kw", h, weights))
+            else:
+                h = broadcast(fn(x, 0.0), (N, width))
+                out.append(weights.T @ h)
+        return out
+
+    def __call__(self, x, weights, values, previous, floor):
+        fam = self.fam
+        K = weights.shape[1]
+        shape = (K, fam.width)
+        S_vals = self.statistics(x, weights, values)
+        sv = values[:, None]
+        best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
+        best_obj = np.full(shape, -np.inf)
+        with np.errstate(all="ignore"):
+            for root_fn in self._root_fns:
+                cand = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv)]
+                ok = self._feasible(cand)
+                obj = broadcast(self._objective_fn(*S_vals, sv, *cand), shape)
+                obj = np.where(np.isfinite(obj), obj, -np.inf)
+                take = ok & (obj > best_obj)
+                best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
+                best_obj = np.where(take, obj, best_obj)
+        return fam.project(fam.params_from_symbols(best), floor)
+
+    def _feasible(self, cand):
+        fam = self.fam
+        ok = np.ones(cand[0].shape, dtype=bool)
+        i = 0
+        for p in fam.free:
+            n = 1 if p.size is None else p.size
+            block = cand[i : i + n]
+            i += n
+            if p.size is None:
+                ok &= p.constraint.feasible(block[0])
+            else:
+                ok &= p.constraint.feasible(np.stack(block, axis=-1))
+        return ok
+
+
+class NumericalMStep:
+    """L-BFGS on the weighted log-likelihood, all states at once (the objective separates)."""
+
+    kind = "numerical"
+
+    def __init__(self, fam, reason: str):
+        self.fam = fam
+        self.reason = reason
+        grads = [sp.diff(fam.expr, sym) for sym in fam.param_symbols]
+        self._grad_fn = lambdify([fam.x, fam.s, *fam.param_symbols], grads)
+
+    def _pack(self, params):
+        return np.concatenate([
+            p.constraint.to_unconstrained(np.asarray(params[p.name], dtype=float)).ravel()
+            for p in self.fam.free
+        ])
+
+    def _unpack(self, u, K):
+        fam, params, i = self.fam, {}, 0
+        for p in fam.free:
+            cols = fam.width if p.size is None else p.size
+            ucols = cols - 1 if p.constraint is simplex else cols
+            block = u[i : i + K * ucols].reshape(K, ucols)
+            i += K * ucols
+            params[p.name] = p.constraint.from_unconstrained(block)
+        return params
+
+    def __call__(self, x, weights, values, previous, floor):
+        fam = self.fam
+        N, K = weights.shape
+        total = weights.sum()
+        if not total > 0:
+            return previous
+        xb, sb = x[:, None, :], values[None, :, None]
+        shape = (N, K, fam.width)
+        wts = weights[:, :, None]
+
+        def objective(u):
+            params = self._unpack(u, K)
+            args = [a[None] for a in fam.symbol_arrays(params)]
+            with np.errstate(all="ignore"):
+                f = broadcast(fam._logpdf(xb, sb, *args), shape)
+                value = -np.sum(wts * f) / total
+                grads = [-np.sum(wts * broadcast(g, shape), axis=0) / total
+                         for g in self._grad_fn(xb, sb, *args)]
+            if not np.isfinite(value):
+                return 1e300, np.zeros_like(u)
+            pieces, i = [], 0
+            for p in fam.free:
+                n = 1 if p.size is None else p.size
+                g = grads[i] if p.size is None else np.concatenate(grads[i : i + n], axis=1)
+                i += n
+                pieces.append(p.constraint.pullback(np.asarray(params[p.name]), g).ravel())
+            grad = np.nan_to_num(np.concatenate(pieces))
+            return value, grad
+
+        start = fam.project(previous, floor)
+        res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
+                       options={"maxiter": 200, "gtol": 1e-9})
+        return fam.project(self._unpack(res.x, K), floor)

@@ -1,0 +1,55 @@
+"""Sympy helpers: vectorised code generation and the split of a log-density into
+sufficient statistics (data part x parameter part)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import sympy as sp
+
+
+class NoClosedForm(Exception):
+    """The log-density does not split into data x parameter terms, or its stationary
+    equations have no usable solution; the reason is the message."""
+
+
+def lambdify(args: Sequence[sp.Symbol], expr):
+    """Lambdify with common-subexpression elimination; returns a numpy function.
+
+    A constant expression comes back from sympy as a bare scalar; callers broadcast.
+    """
+    return sp.lambdify(list(args), expr, modules=["scipy", "numpy"], cse=True)
+
+
+def split_statistics(expr: sp.Expr, params: Sequence[sp.Symbol]):
+    """Write ``expr = const + sum_m g_m(params) * h_m(data)``.
+
+    Returns ``(stats, coefs)``: the distinct data parts h_m (any expression free of the
+    parameters) and their parameter coefficients g_m. Raises `NoClosedForm` when a term
+    mixes data and parameters inside one factor (``|x - loc|``, say).
+    """
+    params = set(params)
+    expanded = sp.expand(sp.expand_log(expr, force=True))
+    grouped: dict[sp.Expr, sp.Expr] = {}
+    for term in sp.Add.make_args(expanded):
+        if not (term.free_symbols & params):
+            continue  # constant for the M-step
+        param_part, data_part = sp.Integer(1), sp.Integer(1)
+        for factor in sp.Mul.make_args(term):
+            has_param = bool(factor.free_symbols & params)
+            has_data = bool(factor.free_symbols - params)
+            if has_param and has_data:
+                raise NoClosedForm(f"the factor {factor} mixes data and parameters")
+            if has_param or factor.is_number:
+                param_part *= factor
+            else:
+                data_part *= factor
+        grouped[data_part] = grouped.get(data_part, sp.Integer(0)) + param_part
+    stats = list(grouped)
+    return stats, [grouped[h] for h in stats]
+
+
+def broadcast(value, shape) -> np.ndarray:
+    """A lambdified result at the full shape (a constant expression returns a scalar)."""
+    return np.broadcast_to(np.asarray(value, dtype=float), shape)

@@ -1,0 +1,294 @@
+"""The FABPS iteration (spec §4): E-step with FAB factors, shrinkage, M-step, exact wFIC.
+
+The engine knows no family. It sees a problem with emission components (each a
+log-density over (sequence, step, state), an M-step from weights, a free-parameter count
+per state, and whether the reward weight is its exponent), a transition family, an
+initial distribution and step rewards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .criterion import PenaltyTerm, fab_log_factor, penalty
+from .forward_backward import forward_backward
+from .weights import reward_to_go, transform
+
+CRITERIA = ("wfic", "fic", "ml")
+
+
+@dataclass
+class FitOptions:
+    """Options of a fit; every random choice flows from `seed`."""
+
+    criterion: str = "wfic"
+    max_states: int | None = None
+    restarts: int = 3
+    seed: int = 0
+    max_iter: int = 300
+    tol: float = 1e-7
+    shrink_threshold: float = 1e-3  # states with N_k < threshold * (number of steps) are removed
+    moves: bool = True  # delete and merge moves after each converged path
+    merge: bool = True
+    screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
+    finalists: int = 2  # candidates run to convergence per search round
+    init: str = "kmeans"
+
+
+@dataclass
+class PathState:
+    """A point of the search: surviving states, parameters, posterior and criterion."""
+
+    states: np.ndarray  # indices into the model's state values
+    params: dict
+    q: np.ndarray
+    logs: list | None = None  # per-emission log-densities at `params`
+    wfic: float = -np.inf
+    converged: bool = False
+    n_iter: int = 0
+    history: list = field(default_factory=list)
+
+    @property
+    def K(self) -> int:
+        return len(self.states)
+
+
+class Engine:
+    """Runs FABPS on a bound problem."""
+
+    def __init__(self, problem, options: FitOptions, progress=None):
+        if options.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}, got {options.criterion!r}")
+        self.p = problem
+        self.opt = options
+        self.progress = progress
+        self.penalised = options.criterion != "ml"
+        self.mask = problem.mask
+        self.n_steps = int(self.mask.sum())
+        self._fixed_w = None
+
+    # ---- weights and penalties ------------------------------------------------------------
+    def weights(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Step weights (n, T): reward-based under wfic, all 1 under fic and ml."""
+        p = self.p
+        if self.opt.criterion != "wfic" or not p.has_policy or not p.has_reward:
+            return self.mask.astype(float)
+        if self._fixed_w is not None:
+            return self._fixed_w
+        r = p.step_rewards(p.values[states], q)
+        opts = p.weight_options
+        w = transform(reward_to_go(r, self.mask, p.discount), self.mask, opts.transform,
+                      opts.normalise, opts.tau, p.data.source)
+        if not p.reward_depends_on_state:
+            self._fixed_w = w
+        return w
+
+    def penalty_terms(self, K: int, w: np.ndarray) -> list[PenaltyTerm]:
+        if not self.penalised:
+            return []
+        terms = []
+        for e in self.p.emissions:
+            coef = e.observed * (w if e.weighted else 1.0)
+            terms.append(PenaltyTerm(e.role, np.full(K, float(e.n_free())), coef))
+        D_trans = self.p.transition.n_free_per_state(K)
+        if D_trans:
+            departs = (np.arange(self.mask.shape[1])[None, :] < (self.p.lengths - 1)[:, None])
+            terms.append(PenaltyTerm("transition", np.full(K, float(D_trans)),
+                                     departs.astype(float)))
+        return terms
+
+    def global_penalty(self, K: int) -> float:
+        if not self.penalised:
+            return 0.0
+        groups = self.p.transition.global_groups(K) + self.p.initial.global_groups(K)
+        return float(sum(0.5 * D * np.log(N) for D, N in groups if D > 0 and N > 0))
+
+    # ---- pieces of one iteration ------------------------------------------------------------
+    def emission_logs(self, states, params) -> list[np.ndarray]:
+        values = self.p.values[states]
+        return [e.log_density(pe, values) for e, pe in zip(self.p.emissions, params["emissions"],
+                                                             strict=True)]
+
+    def combine(self, logs, w) -> np.ndarray:
+        """log p*(o, a | k) per step: the policy term carries the weight as exponent."""
+        total = np.zeros_like(logs[0])
+        for e, lg in zip(self.p.emissions, logs, strict=True):
+            total += lg * w[..., None] if e.weighted else lg
+        return total
+
+    def estep(self, states, params, logs, w, q_prev, penalise=True):
+        """Posterior of the FAB-tilted chain; returns q, transition stats, entropy, log Z."""
+        values = self.p.values[states]
+        K = len(states)
+        log_star = self.combine(logs, w)
+        terms = self.penalty_terms(K, w) if penalise else []
+        log_delta = fab_log_factor(terms, q_prev) if terms else 0.0
+        log_e = log_star + log_delta
+        trans, tp = self.p.transition, params["transition"]
+        stats = trans.new_stats(K)
+        log_p0 = self.p.initial.log_probs(params["initial"])
+        q, log_z = forward_backward(
+            log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1), self.p.lengths,
+            lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
+        )
+        expected = (np.sum(q * log_e) + np.sum(q[:, 0] * log_p0)
+                    + trans.expected_loglik(stats, tp))
+        entropy = float(np.sum(log_z) - expected)
+        return q, stats, entropy, float(np.sum(log_z))
+
+    def mstep(self, states, q, w, trans_stats, previous) -> dict:
+        values = self.p.values[states]
+        emissions = []
+        for i, e in enumerate(self.p.emissions):
+            weights = q * w[..., None] if e.weighted else q
+            prev = previous["emissions"][i] if previous is not None else None
+            emissions.append(e.mstep(weights, values, prev))
+        if trans_stats is None:
+            transition = previous["transition"] if previous is not None else \
+                self.p.transition.init_params(len(states), values)
+        else:
+            transition = self.p.transition.mstep(trans_stats, values)
+        prev_init = previous["initial"] if previous is not None else \
+            self.p.initial.init_params(len(states), states)
+        initial = self.p.initial.mstep(q[:, 0], prev_init)
+        return {"emissions": emissions, "transition": transition, "initial": initial}
+
+    def expected_log_star(self, q, logs, w, trans_stats, params) -> float:
+        """E_q[log p*] at `params`, from the posterior and the transition statistics."""
+        log_p0 = self.p.initial.log_probs(params["initial"])
+        return float(np.sum(q * self.combine(logs, w)) + np.sum(q[:, 0] * log_p0)
+                     + self.p.transition.expected_loglik(trans_stats, params["transition"]))
+
+    def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
+        K = len(states)
+        return (self.expected_log_star(q, logs, w, trans_stats, params) + entropy
+                - penalty(self.penalty_terms(K, w), q) - self.global_penalty(K))
+
+    # ---- shrinkage and restriction ----------------------------------------------------------
+    def restrict(self, state: PathState, keep: np.ndarray, q: np.ndarray | None = None):
+        """The state set `keep` (positions into state.states), parameters restricted."""
+        p = self.p
+        params = {
+            "emissions": [e.restrict(pe, keep) for e, pe in zip(p.emissions,
+                                                                state.params["emissions"],
+                                                                strict=True)],
+            "transition": p.transition.restrict(state.params["transition"], keep),
+            "initial": p.initial.restrict(state.params["initial"], keep),
+        }
+        q = (state.q if q is None else q)[..., keep]
+        q = renormalise(q, self.mask)
+        return PathState(state.states[keep], params, q, None, -np.inf, False, state.n_iter,
+                         list(state.history))
+
+    def _too_small(self, q) -> np.ndarray:
+        occ = q.sum(axis=(0, 1))
+        small = occ < self.opt.shrink_threshold * self.n_steps
+        if small.all():
+            small[np.argmax(occ)] = False
+        return small
+
+    # ---- the iteration ------------------------------------------------------------------------
+    def iterate(self, state: PathState, max_iter: int, tag: str = "fab") -> PathState:
+        """FABPS iterations from `state` (its q is the previous posterior) until convergence."""
+        for _ in range(max_iter):
+            w = self.weights(state.states, state.q)
+            logs = state.logs or self.emission_logs(state.states, state.params)
+            q, stats, H, _ = self.estep(state.states, state.params, logs, w, state.q,
+                                        self.penalised)
+            if self.penalised:
+                small = self._too_small(q)
+                if small.any():
+                    state = self.restrict(state, np.flatnonzero(~small))
+                    state.history.append({"event": "shrink", "n_states": state.K})
+                    continue  # redo the E-step on the survivors
+            params = self.mstep(state.states, q, w, stats, state.params)
+            logs = self.emission_logs(state.states, params)
+            value = self.criterion(state.states, q, w, H, stats, params, logs)
+            previous = state.wfic
+            state = PathState(state.states, params, q, logs, value, False, state.n_iter + 1,
+                              state.history)
+            state.history.append({"iteration": state.n_iter, "wfic": value,
+                                  "n_states": state.K, "stage": tag})
+            if self.progress is not None:
+                self.progress(state)
+            if np.isfinite(previous) and abs(value - previous) <= self.opt.tol * abs(value):
+                state.converged = True
+                break
+        return state
+
+    def start(self, rng: np.random.Generator) -> PathState:
+        """Initial posterior q(0) and the parameters of one M-step from it."""
+        K = self.opt.max_states or len(self.p.values)
+        states = np.arange(K)
+        q0 = initial_posterior(self.p, states, rng, self.opt.init)
+        w = self.weights(states, q0)
+        params = self.mstep(states, q0, w, None, None)
+        return PathState(states, params, q0)
+
+    def log_likelihood(self, state: PathState) -> float:
+        """Plain observed-data log-likelihood: unweighted, unpenalised."""
+        logs = self.emission_logs(state.states, state.params)
+        ones = self.mask.astype(float)
+        *_, log_z = self.estep(state.states, state.params, logs, ones, state.q, penalise=False)
+        return log_z
+
+
+def renormalise(q: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Rows of q summing to one over the states kept (uniform where nothing is left)."""
+    total = q.sum(axis=-1, keepdims=True)
+    K = q.shape[-1]
+    out = np.where(total > 1e-300, q / np.where(total > 1e-300, total, 1.0), 1.0 / K)
+    return out * mask[..., None]
+
+
+def initial_posterior(problem, states, rng, method: str) -> np.ndarray:
+    """q(0): k-means++ clusters on the standardised step features, ordered like the state
+    values, softened with Dirichlet noise; or plain Dirichlet rows ("random")."""
+    mask = problem.mask
+    n, T = mask.shape
+    K = len(states)
+    noise = rng.dirichlet(np.ones(K), size=(n, T))
+    if method == "random" or K == 1:
+        return noise * mask[..., None]
+    feats = [np.nan_to_num(e_x) for e_x in _step_features(problem)]
+    X = np.concatenate(feats, axis=-1)[mask]
+    sd = X.std(axis=0)
+    X = (X - X.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
+    centres = _kmeans(X, K, rng)
+    d2 = ((X[:, None, :] - centres[None]) ** 2).sum(-1)
+    hard = np.zeros_like(d2)
+    hard[np.arange(len(X)), d2.argmin(axis=1)] = 1.0
+    order = np.argsort(centres[:, 0])  # first feature: the observation
+    by_value = np.argsort(np.argsort(problem.values[states]))
+    hard = hard[:, order][:, by_value]
+    q = np.zeros((n, T, K))
+    q[mask] = 0.8 * hard + 0.2 * noise[mask]
+    return q
+
+
+def _step_features(problem):
+    data = problem.data
+    out = [data.observations]
+    if data.actions is not None:
+        out.append(data.actions)
+    return out
+
+
+def _kmeans(X: np.ndarray, K: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
+    """k-means++ seeding and a few Lloyd steps on a subsample."""
+    if len(X) > 5000:
+        X = X[rng.choice(len(X), 5000, replace=False)]
+    centres = [X[rng.integers(len(X))]]
+    for _ in range(1, K):
+        d2 = np.min(((X[:, None, :] - np.array(centres)[None]) ** 2).sum(-1), axis=1)
+        prob = d2 / d2.sum() if d2.sum() > 0 else np.full(len(X), 1.0 / len(X))
+        centres.append(X[rng.choice(len(X), p=prob)])
+    C = np.array(centres)
+    for _ in range(iters):
+        lab = ((X[:, None, :] - C[None]) ** 2).sum(-1).argmin(axis=1)
+        for k in range(K):
+            if np.any(lab == k):
+                C[k] = X[lab == k].mean(axis=0)
+    return C

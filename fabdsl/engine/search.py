@@ -1,0 +1,103 @@
+"""Model search: FAB paths over restarts, then greedy delete and merge moves (spec §4).
+
+Shrinkage alone stalls at too many states on the paper's own example; a move removes a
+state (or fuses two), reruns the iteration and is kept only if the exact criterion rises.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .fabps import Engine, FitOptions, PathState, renormalise
+
+
+@dataclass
+class SearchOutcome:
+    best: PathState
+    restarts: list = field(default_factory=list)  # final criterion of each restart
+    moves: list = field(default_factory=list)  # accepted moves of the best restart
+
+
+def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
+    """Best of `options.restarts` seeded FAB paths, each improved by moves."""
+    engine = Engine(problem, options, progress)
+    seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
+    best, finals, best_moves = None, [], []
+    for r, seed in enumerate(seeds):
+        rng = np.random.default_rng(seed)
+        state = engine.iterate(engine.start(rng), options.max_iter, tag=f"restart {r}")
+        moves = []
+        if options.moves and engine.penalised:
+            state, moves = improve(engine, state)
+        finals.append({"restart": r, "wfic": state.wfic, "n_states": state.K})
+        if best is None or state.wfic > best.wfic:
+            best, best_moves = state, moves
+    return SearchOutcome(best, finals, best_moves)
+
+
+def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
+    """Greedy moves until no candidate raises the criterion."""
+    opt = engine.opt
+    accepted = []
+    while state.K > 1:
+        candidates = [(f"delete state {engine.p.values[state.states[k]]:g}", delete(engine, state, k))
+                      for k in range(state.K)]
+        if opt.merge:
+            for k1, k2 in closest_pairs(engine, state, opt.finalists + 1):
+                label = (f"merge states {engine.p.values[state.states[k1]]:g}+"
+                         f"{engine.p.values[state.states[k2]]:g}")
+                candidates.append((label, merge(engine, state, k1, k2)))
+        screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
+                    for label, c in candidates]
+        screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
+        finals = [(label, engine.iterate(c, opt.max_iter, tag=label))
+                  for label, c in screened[: opt.finalists]]
+        label, best = max(finals, key=lambda lc: lc[1].wfic)
+        if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
+            break
+        move = {"event": "move", "move": label, "wfic_before": state.wfic,
+                "wfic_after": best.wfic, "n_states": best.K}
+        best.history.append(move)
+        accepted.append(move)
+        state = best
+    return state, accepted
+
+
+def delete(engine: Engine, state: PathState, k: int) -> PathState:
+    keep = np.array([j for j in range(state.K) if j != k])
+    return engine.restrict(state, keep)
+
+
+def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
+    """Fuse k2 into k1 (the larger one keeps its value); emission parameters refitted."""
+    occ = state.q.sum(axis=(0, 1))
+    if occ[k2] > occ[k1]:
+        k1, k2 = k2, k1
+    q = state.q.copy()
+    q[..., k1] += q[..., k2]
+    keep = np.array([j for j in range(state.K) if j != k2])
+    cand = engine.restrict(state, keep, q)
+    w = engine.weights(cand.states, cand.q)
+    refit = engine.mstep(cand.states, cand.q, w, None, cand.params)
+    cand.params["emissions"] = refit["emissions"]
+    return cand
+
+
+def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, int]]:
+    """The m state pairs whose emission log-densities differ least where either is used."""
+    logs = state.logs or engine.emission_logs(state.states, state.params)
+    total = sum(logs)
+    q = state.q
+    scores = []
+    for k1, k2 in itertools.combinations(range(state.K), 2):
+        weight = q[..., k1] + q[..., k2]
+        gap = np.sum(weight * np.abs(total[..., k1] - total[..., k2])) / max(weight.sum(), 1e-300)
+        scores.append((gap, k1, k2))
+    scores.sort()
+    return [(k1, k2) for _, k1, k2 in scores[:m]]
+
+
+__all__ = ["run_search", "improve", "SearchOutcome", "renormalise"]

@@ -1,0 +1,15 @@
+"""Errors that a user can cause and fix: the command line prints them without a traceback."""
+
+from __future__ import annotations
+
+
+class FabdslError(Exception):
+    """A mistake in a model file, a data file or an option, explained in one paragraph."""
+
+
+class ModelError(FabdslError):
+    """A model declaration that cannot be compiled."""
+
+
+class DataError(FabdslError):
+    """A data file that does not match the model or the data contract."""

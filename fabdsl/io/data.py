@@ -1,0 +1,193 @@
+"""The data file contract (spec §7): loading, validation against a model, padding."""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError
+
+KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states")
+
+
+@dataclass
+class Dataset:
+    """Logged trajectories, padded to a common length T.
+
+    Attributes
+    ----------
+    observations : (n, T, width) float, NaN where missing
+    actions : (n, T, width) float, or None for a model without actions
+    lengths : (n,) int, 1 <= lengths <= T
+    rewards : (n, T) float or None
+    states : (n, T) int or None (true states of simulated data; never read by fit)
+    source : where the data came from, for messages
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray | None
+    lengths: np.ndarray
+    rewards: np.ndarray | None = None
+    states: np.ndarray | None = None
+    source: str = "<arrays>"
+
+    @property
+    def n_sequences(self) -> int:
+        return self.observations.shape[0]
+
+    @property
+    def max_length(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(n, T) bool: steps inside their sequence."""
+        return np.arange(self.max_length)[None, :] < self.lengths[:, None]
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.lengths.sum())
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of an .npz file, read without pickles."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"data file {path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {key: npz[key] for key in npz.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise DataError(
+            f"data file {path}: cannot be read as an .npz archive of plain arrays ({exc}); "
+            f"object arrays and pickles are refused"
+        ) from None
+
+
+def load_data(path: str | Path, model) -> Dataset:
+    """Read and validate a data file against a declared (or compiled) model."""
+    return dataset_from_arrays(model, read_npz(path), source=f"data file {path}")
+
+
+def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
+    """Validate arrays (keys of the data contract) against `model` and pad them."""
+    decl = getattr(model, "declaration", model)
+    obs_var = decl.variables.get("observation")
+    act_var = decl.variables.get("action")
+    if "observations" not in arrays:
+        raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
+    obs = _as_steps(arrays["observations"], obs_var.space, source, "observations")
+    n, T = obs.shape[:2]
+    if n < 1 or T < 1:
+        raise DataError(f"{source}: 'observations' holds no steps (shape {obs.shape})")
+    lengths = _lengths(arrays.get("lengths"), n, T, source)
+    mask = np.arange(T)[None, :] < lengths[:, None]
+    _check_finite_or_nan(obs, mask, source, "observations")
+    if obs_var.space.discrete:
+        _check_categories(obs, mask, obs_var.space.n, source, "observations", allow_nan=True)
+
+    actions = None
+    if act_var is not None:
+        if "actions" not in arrays:
+            raise DataError(
+                f"{source}: key 'actions' is missing, but the model declares an action space; "
+                f"found {sorted(arrays)}"
+            )
+        actions = _as_steps(arrays["actions"], act_var.space, source, "actions")
+        if actions.shape[:2] != (n, T):
+            raise DataError(
+                f"{source}: 'actions' has shape {arrays['actions'].shape} but 'observations' "
+                f"has {arrays['observations'].shape}; both need (n, T, ...) with the same n and T"
+            )
+        bad = ~np.isfinite(actions).all(axis=-1) & mask
+        if bad.any():
+            i, t = np.argwhere(bad)[0]
+            raise DataError(
+                f"{source}: 'actions' has NaN or infinity at sequence {i}, step {t} "
+                f"({int(bad.sum())} such steps); actions must be finite"
+            )
+        if act_var.space.discrete:
+            _check_categories(actions, mask, act_var.space.n, source, "actions", allow_nan=False)
+        actions = np.where(mask[..., None], actions, 0.0)
+
+    rewards = arrays.get("rewards")
+    if rewards is not None:
+        rewards = np.asarray(rewards, dtype=float)
+        if rewards.shape != (n, T):
+            raise DataError(f"{source}: 'rewards' needs shape {(n, T)}, got {rewards.shape}")
+        bad = ~np.isfinite(rewards) & mask
+        if bad.any():
+            i, t = np.argwhere(bad)[0]
+            raise DataError(f"{source}: 'rewards' is not finite at sequence {i}, step {t}")
+        rewards = np.where(mask, rewards, 0.0)
+    elif decl.reward_spec == "recorded":
+        raise DataError(
+            f"{source}: the model reads recorded rewards, but key 'rewards' is missing"
+        )
+
+    states = arrays.get("states")
+    if states is not None:
+        states = np.asarray(states)
+        if states.shape != (n, T):
+            raise DataError(f"{source}: 'states' needs shape {(n, T)}, got {states.shape}")
+    obs = np.where(mask[..., None], obs, np.nan)
+    return Dataset(obs, actions, lengths, rewards, states, source)
+
+
+def _as_steps(arr, space, source, key) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "biuf":
+        raise DataError(f"{source}: '{key}' must hold numbers, got dtype {arr.dtype}")
+    arr = arr.astype(float)
+    width = space.width
+    if arr.ndim == 2 and space.dim is None:
+        return arr[..., None]
+    if arr.ndim == 3 and arr.shape[2] == width:
+        return arr
+    want = "(n, T)" if space.dim is None else f"(n, T, {width})"
+    raise DataError(
+        f"{source}: '{key}' has shape {arr.shape}, expected {want} for the declared "
+        f"{space.describe()} space"
+    )
+
+
+def _lengths(lengths, n, T, source) -> np.ndarray:
+    if lengths is None:
+        return np.full(n, T, dtype=np.int64)
+    lengths = np.asarray(lengths)
+    if lengths.shape != (n,) or lengths.dtype.kind not in "iu":
+        raise DataError(
+            f"{source}: 'lengths' must be {n} integers, one per sequence, got shape "
+            f"{lengths.shape} of dtype {lengths.dtype}"
+        )
+    bad = np.nonzero((lengths < 1) | (lengths > T))[0]
+    if bad.size:
+        i = bad[0]
+        raise DataError(
+            f"{source}: 'lengths' of sequence {i} is {lengths[i]}, expected 1 to T = {T}"
+        )
+    return lengths.astype(np.int64)
+
+
+def _check_finite_or_nan(arr, mask, source, key):
+    bad = np.isinf(arr).any(axis=-1) & mask
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise DataError(
+            f"{source}: '{key}' is infinite at sequence {i}, step {t}; use NaN for a missing value"
+        )
+
+
+def _check_categories(arr, mask, n_categories, source, key, allow_nan):
+    vals = arr[..., 0]
+    present = mask & ~np.isnan(vals) if allow_nan else mask
+    bad = present & ((vals != np.round(vals)) | (vals < 0) | (vals >= n_categories))
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise DataError(
+            f"{source}: '{key}' at sequence {i}, step {t} is {vals[i, t]:g}; the declared "
+            f"space is discrete with categories 0 to {n_categories - 1}"
+        )

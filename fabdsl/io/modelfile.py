@@ -1,0 +1,51 @@
+"""Loading a model file: a Python module that declares exactly one `fd.Model`.
+
+A model file is Python code and runs when loaded; load only files you trust.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import traceback
+from pathlib import Path
+
+from ..errors import FabdslError, ModelError
+from ..language.model import Model
+
+
+def load_model_file(path: str | Path):
+    """Import `path` and compile the one `Model` it declares at module level."""
+    from ..compiler.model import compile_model
+
+    path = Path(path)
+    where = f"model file {path}"
+    if not path.exists():
+        raise ModelError(f"{where}: no such file")
+    if path.suffix != ".py":
+        raise ModelError(f"{where}: expected a Python file ending in .py")
+    source = path.read_text()
+    name = f"_fabdsl_model_{abs(hash(str(path.resolve())))}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    except FabdslError as exc:
+        raise ModelError(f"{where}: {exc}") from None
+    except Exception as exc:
+        tb = traceback.extract_tb(exc.__traceback__)
+        line = next((f.lineno for f in reversed(tb) if f.filename == str(path)), None)
+        at = f" (line {line})" if line else ""
+        raise ModelError(
+            f"{where} failed to import{at}: {type(exc).__name__}: {exc}"
+        ) from None
+    finally:
+        sys.modules.pop(name, None)
+    models = [(k, v) for k, v in vars(module).items() if isinstance(v, Model)]
+    if not models:
+        raise ModelError(f"{where} declares no model: assign an fd.Model(...) at module level")
+    if len(models) > 1:
+        names = ", ".join(k for k, _ in models)
+        raise ModelError(f"{where} declares {len(models)} models ({names}); declare exactly one")
+    return compile_model(models[0][1], where=where, source=source)

@@ -1,0 +1,140 @@
+"""Density families for observations and policies.
+
+A family declares its parameters once, each with a constraint, and its log-density as a
+sympy expression of one data value and those parameters. Everything else (free-parameter
+counts, vectorised log-densities, M-steps) is derived by the compiler. The built-in
+families below use exactly the mechanism available to users: subclass `Family`, fill in
+`parameters` and `log_density`, optionally `sample`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+import sympy as sp
+
+from .constraints import Constraint, positive, real, simplex
+
+
+@dataclass(frozen=True)
+class Free:
+    """A parameter estimated per hidden state, under `constraint` (the family's default if None)."""
+
+    constraint: Constraint | None = None
+
+
+def free(constraint: Constraint | None = None) -> Free:
+    """Mark a family parameter as free: one value per hidden state, fitted by the M-step.
+
+    Parameters
+    ----------
+    constraint
+        Overrides the family's declared constraint (`fd.real`, `fd.positive`, `fd.simplex`, ...).
+    """
+    if constraint is not None and not isinstance(constraint, Constraint):
+        raise TypeError(f"free() takes a constraint such as fd.positive, got {constraint!r}")
+    return Free(constraint)
+
+
+class Family:
+    """Base class of observation and policy families.
+
+    Subclasses set
+
+    * ``parameters``: name -> default `Constraint`, in the order of `log_density`'s arguments;
+    * ``log_density(self, x, **params)``: a sympy expression, x a scalar data symbol, a vector
+      parameter given as a list of symbols;
+    * optionally ``param_size(name, space)`` for vector parameters (None means scalar),
+      ``sample(rng, **params)`` for `fabdsl simulate`, ``support`` ("real", "discrete" or None
+      for either) and ``elementwise`` (apply per entry of a vector space).
+
+    Instances bind each parameter to a number, a sympy expression of the state's value
+    (``loc=s``), or `free()`; an unbound parameter is free under its declared constraint.
+    """
+
+    parameters: ClassVar[dict[str, Constraint]] = {}
+    elementwise: ClassVar[bool] = True
+    support: ClassVar[str | None] = "real"
+
+    def __init__(self, **bindings):
+        unknown = sorted(set(bindings) - set(self.parameters))
+        if unknown:
+            raise TypeError(
+                f"{type(self).__name__} has no parameter {', '.join(map(repr, unknown))}; "
+                f"its parameters are {', '.join(self.parameters) or 'none'}"
+            )
+        self.bindings = {name: bindings.get(name, Free()) for name in self.parameters}
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    def param_size(self, name: str, space) -> int | None:
+        """Entries of parameter `name` for data in `space`; None for a scalar."""
+        return None
+
+    def log_density(self, x: sp.Symbol, **params) -> sp.Expr:
+        raise NotImplementedError(f"{self.name} does not define log_density")
+
+    def sample(self, rng: np.random.Generator, **params) -> np.ndarray:
+        raise NotImplementedError(f"{self.name} has no sampler; fabdsl simulate needs one")
+
+    def has_sampler(self) -> bool:
+        return type(self).sample is not Family.sample
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={_show(v)}" for k, v in self.bindings.items())
+        return f"{self.name}({args})"
+
+
+def _show(value) -> str:
+    if isinstance(value, Free):
+        return f"free({value.constraint or ''})"
+    return str(value)
+
+
+class Normal(Family):
+    """Gaussian density N(x | loc, scale²)."""
+
+    parameters = {"loc": real, "scale": positive}
+
+    def log_density(self, x, loc, scale):
+        return -sp.log(scale) - sp.log(2 * sp.pi) / 2 - (x - loc) ** 2 / (2 * scale**2)
+
+    def sample(self, rng, loc, scale):
+        return rng.normal(loc, scale)
+
+
+class Laplace(Family):
+    """Laplace density exp(-|x - loc| / scale) / (2 scale)."""
+
+    parameters = {"loc": real, "scale": positive}
+
+    def log_density(self, x, loc, scale):
+        return -sp.log(2 * scale) - sp.Abs(x - loc) / scale
+
+    def sample(self, rng, loc, scale):
+        return rng.laplace(loc, scale)
+
+
+class Categorical(Family):
+    """Categorical distribution on a `Discrete(n)` space: P(x = c) = probs[c]."""
+
+    parameters = {"probs": simplex}
+    elementwise = False
+    support = "discrete"
+
+    def param_size(self, name, space):
+        return space.n
+
+    def log_density(self, x, probs):
+        return sum(
+            sp.log(p) * sp.Piecewise((1, sp.Eq(x, c)), (0, True)) for c, p in enumerate(probs)
+        )
+
+    def sample(self, rng, probs):
+        probs = np.atleast_2d(probs)
+        u = rng.random(probs.shape[0])
+        return (u[:, None] > np.cumsum(probs, axis=1)).sum(axis=1).clip(0, probs.shape[1] - 1)

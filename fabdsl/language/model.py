@@ -1,0 +1,210 @@
+"""The `Model` declaration: what a model file builds, top to bottom like the mathematics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+from ..errors import ModelError
+from .dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from .families import Family
+from .spaces import Discrete, Real
+
+WEIGHT_TRANSFORMS = ("shift", "exp", "raw")
+WEIGHT_NORMALISATIONS = ("mean", "none")
+
+
+@dataclass(frozen=True)
+class States:
+    """Hidden states: at most `max` of them, each with a numeric value (default 1..max)."""
+
+    max: int
+    values: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.max, (int, np.integer)) or self.max < 1:
+            raise ModelError(f"States(max=...) needs an integer of at least 1, got {self.max!r}")
+        if self.values is not None:
+            values = tuple(float(v) for v in self.values)
+            if len(values) != self.max:
+                raise ModelError(
+                    f"States(values=...) has {len(values)} values for max={self.max} states"
+                )
+            if len(set(values)) != len(values):
+                raise ModelError(f"States(values=...) must be distinct, got {values}")
+            object.__setattr__(self, "values", values)
+
+    def value_array(self) -> np.ndarray:
+        if self.values is None:
+            return np.arange(1, self.max + 1, dtype=float)
+        return np.array(self.values, dtype=float)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """How reward-to-go becomes the non-negative weight of each step's policy term (spec §2).
+
+    transform: ``shift`` (Q - min Q), ``exp`` (exp((Q - max Q) / tau)) or ``raw`` (Q as is,
+    an error where negative); normalise: ``mean`` (w / mean w) or ``none``.
+    """
+
+    transform: str = "shift"
+    normalise: str = "mean"
+    tau: float = 1.0
+
+    def __post_init__(self):
+        if self.transform not in WEIGHT_TRANSFORMS:
+            raise ModelError(
+                f"Weights(transform={self.transform!r}): expected one of {WEIGHT_TRANSFORMS}"
+            )
+        if self.normalise not in WEIGHT_NORMALISATIONS:
+            raise ModelError(
+                f"Weights(normalise={self.normalise!r}): expected one of {WEIGHT_NORMALISATIONS}"
+            )
+        if not self.tau > 0:
+            raise ModelError(f"Weights(tau={self.tau!r}) must be positive")
+
+
+@dataclass
+class Variable:
+    """A declared data column: its symbol(s), its space and the data-file key it is read from."""
+
+    role: str  # "action" or "observation"
+    key: str
+    space: Real | Discrete
+    symbols: tuple[sp.Symbol, ...]
+    family: Family | None = None
+
+    @property
+    def symbol(self):
+        """The sympy symbol for a scalar column, a tuple of symbols for a vector."""
+        return self.symbols[0] if self.space.dim is None else self.symbols
+
+
+@dataclass
+class Model:
+    """A partially observed decision process with reward, declared for FABPS.
+
+    Parameters
+    ----------
+    name
+        Shown in summaries and recorded in result files.
+    states
+        `States` (or an int, the maximum number of hidden states).
+    discount
+        beta in [0, 1): the discount of the reward-to-go weights.
+    weights
+        `Weights`: transform and normalisation of the reward-to-go.
+    """
+
+    name: str
+    states: States | int
+    discount: float = 0.9
+    weights: Weights = field(default_factory=Weights)
+
+    def __post_init__(self):
+        if isinstance(self.states, (int, np.integer)):
+            self.states = States(max=int(self.states))
+        if not isinstance(self.states, States):
+            raise ModelError(f"Model(states=...) takes fd.States(max=K), got {self.states!r}")
+        if not (0 <= float(self.discount) < 1):
+            raise ModelError(f"Model(discount={self.discount!r}): expected 0 <= discount < 1")
+        self.state = sp.Symbol("s", real=True)
+        self.variables: dict[str, Variable] = {}
+        self.transition_family = None
+        self.initial_distribution = Uniform()
+        self.reward_spec = None  # sympy expression, "recorded" or None
+        self._default_transition = Tabular()
+
+    # ---- spaces -------------------------------------------------------------------------
+    def action(self, space: Real | Discrete, name: str = "a"):
+        """Declare the action space; returns its sympy symbol (a tuple for a vector)."""
+        return self._declare("action", "actions", space, name)
+
+    def observation(self, space: Real | Discrete, name: str = "o"):
+        """Declare the observation space; returns its sympy symbol (a tuple for a vector)."""
+        return self._declare("observation", "observations", space, name)
+
+    def _declare(self, role, key, space, name):
+        if role in self.variables:
+            raise ModelError(f"model {self.name!r} declares its {role} space twice")
+        if not isinstance(space, (Real, Discrete)):
+            raise ModelError(
+                f"model {self.name!r}: the {role} space must be fd.Real() or fd.Discrete(n), "
+                f"got {space!r}"
+            )
+        if space.dim is None:
+            symbols = (sp.Symbol(name, real=True),)
+        else:
+            symbols = tuple(sp.Symbol(f"{name}{j}", real=True) for j in range(space.dim))
+        var = Variable(role, key, space, symbols)
+        self.variables[role] = var
+        return var.symbol
+
+    # ---- families -----------------------------------------------------------------------
+    def observe(self, symbol, family: Family) -> None:
+        """Declare the observation family p_o(o | s)."""
+        self._attach("observation", symbol, family)
+
+    def act(self, symbol, family: Family) -> None:
+        """Declare the policy family pi(a | s)."""
+        self._attach("action", symbol, family)
+
+    def _attach(self, role, symbol, family):
+        var = self.variables.get(role)
+        if var is None:
+            raise ModelError(
+                f"model {self.name!r}: declare the {role} space with model.{role}(...) before "
+                f"giving it a family"
+            )
+        if symbol is not var.symbol and symbol != var.symbol:
+            raise ModelError(
+                f"model {self.name!r}: {symbol!r} is not the declared {role} symbol {var.symbol!r}"
+            )
+        if not isinstance(family, Family):
+            raise ModelError(
+                f"model {self.name!r}: the {role} family must be an fd family such as "
+                f"fd.Normal(...), got {family!r}"
+            )
+        if var.family is not None:
+            raise ModelError(f"model {self.name!r} gives the {role} a family twice")
+        var.family = family
+
+    def transition(self, family: Tabular | NearestRank) -> None:
+        """Declare the transition family p(s_t | s_{t-1}, a_{t-1})."""
+        if not isinstance(family, (Tabular, NearestRank)):
+            raise ModelError(
+                f"model {self.name!r}: the transition must be fd.Tabular(...) or "
+                f"fd.NearestRank(...), got {family!r}"
+            )
+        self.transition_family = family
+
+    def initial(self, distribution: Uniform | FixedInitial | Learned) -> None:
+        """Declare the initial distribution p0 (default uniform)."""
+        if not isinstance(distribution, (Uniform, FixedInitial, Learned)):
+            raise ModelError(
+                f"model {self.name!r}: the initial distribution must be fd.Uniform(), "
+                f"fd.FixedInitial(probs) or fd.Learned(), got {distribution!r}"
+            )
+        self.initial_distribution = distribution
+
+    def reward(self, expr) -> None:
+        """Declare r(s, a[, o]) as an expression, or ``"recorded"`` to read the data's rewards."""
+        if isinstance(expr, str):
+            if expr != "recorded":
+                raise ModelError(
+                    f"model {self.name!r}: reward must be an expression or 'recorded', got {expr!r}"
+                )
+            self.reward_spec = "recorded"
+            return
+        self.reward_spec = sp.sympify(expr)
+
+    # ---- conveniences -------------------------------------------------------------------
+    @property
+    def transition_spec(self):
+        return self.transition_family or self._default_transition
+
+    def __repr__(self) -> str:
+        return f"Model({self.name!r}, states={self.states.max})"

@@ -1,0 +1,59 @@
+"""Simulate trajectories from a compiled model with given parameters (spec §5: the expert
+sees the state, a_t ~ pi_{s_t})."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
+             rng: np.random.Generator, record_rewards: bool = False) -> dict[str, np.ndarray]:
+    """Arrays of the data contract: observations, actions (if any), states, rewards (opt.).
+
+    `states` are indices into the model's state values; `states` in the output are indices
+    into those same declared values (0-based).
+    """
+    values = compiled.values[states]
+    K = len(states)
+    trans = compiled._transition_for(None)
+    fams = compiled.families
+    p0 = params["initial"]["probs"]
+    s = _categorical(rng, np.broadcast_to(p0, (n, K)))
+    hidden = np.zeros((n, T), dtype=np.int64)
+    draws = {f.role: np.zeros((n, T, f.variable.space.width)) for f in fams}
+    for t in range(T):
+        hidden[:, t] = s
+        for i, fam in enumerate(fams):
+            draws[fam.role][:, t] = fam.sample(rng, values[s], _rows(params["emissions"][i], s))
+        if t + 1 < T:
+            act = draws["action"][:, t] if "action" in draws else np.zeros((n, 1))
+            s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))
+    out = {"observations": _squeeze(draws["observation"], compiled.observation),
+           "states": states[hidden]}
+    if compiled.policy is not None:
+        out["actions"] = _squeeze(draws["action"], compiled.policy)
+    if record_rewards and compiled.reward_kind == "expression":
+        out["rewards"] = _rewards(compiled, values[hidden], draws)
+    return out
+
+
+def _rows(params: dict, s: np.ndarray) -> dict:
+    return {k: np.asarray(v)[s] for k, v in params.items()}
+
+
+def _categorical(rng, probs: np.ndarray) -> np.ndarray:
+    u = rng.random(probs.shape[0])
+    return np.minimum((u[:, None] > np.cumsum(probs, axis=1)).sum(axis=1), probs.shape[1] - 1)
+
+
+def _squeeze(arr, fam):
+    arr = arr[..., 0] if fam.variable.space.dim is None else arr
+    return arr.astype(np.int64) if fam.variable.space.discrete else arr
+
+
+def _rewards(compiled, state_values, draws):
+    args = [state_values]
+    if "action" in draws:
+        args += [draws["action"][..., j] for j in range(draws["action"].shape[-1])]
+    args += [draws["observation"][..., j] for j in range(draws["observation"].shape[-1])]
+    return np.broadcast_to(compiled._reward_fn(*args), state_values.shape).astype(float)
