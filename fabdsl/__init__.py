@@ -18,3 +18,8 @@ __all__ = [
     "Laplace", "Learned", "Model", "ModelError", "NearestRank", "Normal", "Real", "States",
     "Tabular", "Uniform", "Weights", "free", "positive", "real", "simplex", "unit_interval",
 ]
+
+from .api import FABPS, fit, load_data, load_model, simulate  # noqa: E402
+from .result import FitResult  # noqa: E402
+
+__all__ += ["FABPS", "FitResult", "fit", "load_data", "load_model", "simulate"]

@@ -1,0 +1,191 @@
+"""The Python API: the same operations as the command line, on objects.
+
+>>> import fabdsl as fd
+>>> model = fd.load_model("models/paper_synthetic.py")
+>>> data = fd.load_data("examples/paper_synthetic.npz", model)
+>>> result = fd.fit(model, data, seed=0)
+>>> result.n_states, result.wfic
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .compiler.model import CompiledModel, compile_model
+from .engine.fabps import CRITERIA, Engine, FitOptions
+from .engine.search import run_search
+from .errors import FabdslError
+from .io.data import Dataset, dataset_from_arrays
+from .io.data import load_data as _load_data
+from .io.modelfile import load_model_file
+from .io.params import params_from_json
+from .language.model import Model
+from .result import FitResult, read_result
+from .simulate import simulate as _simulate
+
+
+def load_model(path_or_model: str | Path | Model) -> CompiledModel:
+    """Compile a model file (Python code, executed) or an `fd.Model` declaration."""
+    if isinstance(path_or_model, CompiledModel):
+        return path_or_model
+    if isinstance(path_or_model, Model):
+        return compile_model(path_or_model)
+    return load_model_file(path_or_model)
+
+
+def load_data(path_or_arrays, model) -> Dataset:
+    """Read a data file (or a dict of arrays) and validate it against the model."""
+    model = load_model(model)
+    if isinstance(path_or_arrays, Dataset):
+        return path_or_arrays
+    if isinstance(path_or_arrays, dict):
+        return dataset_from_arrays(model, path_or_arrays)
+    return _load_data(path_or_arrays, model)
+
+
+def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
+        restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
+        moves: bool = True, progress: Callable | None = None, **options) -> FitResult:
+    """Fit by FABPS and select the number of states.
+
+    Parameters
+    ----------
+    model
+        A model file path, an `fd.Model` or a compiled model.
+    data
+        A data file path, a dict of arrays, or a `Dataset`.
+    criterion
+        ``wfic`` (reward-weighted, default), ``fic`` (all weights 1) or ``ml`` (no penalty,
+        fixed K: plain EM).
+    max_states
+        Start from this many states (default: the model's maximum).
+    restarts
+        Independent seeded starts; the best final criterion is kept.
+    seed
+        Seed of every random choice; recorded in the result.
+    moves
+        Delete and merge moves after each converged FAB path (spec §4).
+    progress
+        Called with the current path state after every iteration.
+    """
+    model = load_model(model)
+    data = load_data(data, model)
+    opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, options)
+    bound = model.bind(data)
+    started = time.perf_counter()
+    outcome = run_search(bound, opts, progress)
+    best = outcome.best
+    log_lik = Engine(bound, FitOptions(criterion="ml")).log_likelihood(best)
+    seconds = time.perf_counter() - started
+    history = [h for h in best.history if "iteration" in h]
+    events = [h for h in best.history if "iteration" not in h]
+    return FitResult(
+        model=model, criterion=criterion, seed=seed, options=dataclasses.asdict(opts),
+        states=best.states, params=best.params, q=best.q, wfic=best.wfic,
+        converged=best.converged, n_iter=len(history), history=history, events=events,
+        restarts=outcome.restarts, train_log_likelihood=log_lik, seconds=seconds,
+        weights=_weights_info(model, bound, criterion),
+        data_info={"source": data.source, "n_sequences": data.n_sequences,
+                   "n_steps": data.n_steps, "max_length": data.max_length},
+    )
+
+
+def _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, extra):
+    if criterion not in CRITERIA:
+        raise FabdslError(f"criterion {criterion!r}: expected one of {', '.join(CRITERIA)}")
+    if max_states is not None:
+        if not isinstance(max_states, (int, np.integer)) or max_states < 1:
+            raise FabdslError(f"max_states must be an integer of at least 1, got {max_states!r}")
+        if max_states > model.n_max:
+            raise FabdslError(
+                f"max_states {max_states} exceeds the {model.n_max} states the model declares "
+                f"(fd.States(max={model.n_max})); raise it there"
+            )
+    if restarts < 1:
+        raise FabdslError(f"restarts must be at least 1, got {restarts}")
+    if max_iter < 1:
+        raise FabdslError(f"max_iter must be at least 1, got {max_iter}")
+    if not tol > 0:
+        raise FabdslError(f"tol must be positive, got {tol}")
+    known = {f.name for f in dataclasses.fields(FitOptions)}
+    unknown = sorted(set(extra) - known)
+    if unknown:
+        raise FabdslError(f"unknown fit options {unknown}; known: {sorted(known)}")
+    return FitOptions(criterion=criterion, max_states=max_states, restarts=restarts,
+                      seed=int(seed), max_iter=max_iter, tol=tol, moves=moves, **extra)
+
+
+def _weights_info(model, bound, criterion) -> dict:
+    w = model.weights
+    if criterion != "wfic" or not bound.has_policy or not bound.has_reward:
+        source = "none: all weights 1" + (f" (criterion {criterion})" if criterion != "wfic"
+                                          else "")
+    elif model.reward_kind == "recorded":
+        source = "recorded rewards"
+    elif model.reward_uses_state:
+        source = "reward expression, expected under the posterior, refreshed each iteration"
+    else:
+        source = "reward expression"
+    return {"source": source, "transform": w.transform, "normalise": w.normalise,
+            "tau": w.tau, "discount": model.discount}
+
+
+def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
+             record_rewards: bool = False) -> dict[str, np.ndarray]:
+    """Simulate n sequences of T steps; `params` as in a truth or result file."""
+    model = load_model(model)
+    if isinstance(params, (str, Path)):
+        params = read_result(params)
+        source = "parameters file"
+    else:
+        source = "parameters"
+    if n < 1 or T < 1:
+        raise FabdslError(f"simulate needs n >= 1 and T >= 1, got n={n}, T={T}")
+    states, values = params_from_json(model, params, source)
+    return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards)
+
+
+class FABPS:
+    """Estimator-style interface (scikit-learn conventions): ``FABPS(model).fit(data)``.
+
+    Fitted attributes end with an underscore: ``n_states_``, ``wfic_``, ``history_``,
+    ``parameters_``, ``result_``.
+    """
+
+    def __init__(self, model, criterion: str = "wfic", max_states: int | None = None,
+                 restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
+                 moves: bool = True):
+        self.model = model
+        self.criterion = criterion
+        self.max_states = max_states
+        self.restarts = restarts
+        self.seed = seed
+        self.max_iter = max_iter
+        self.tol = tol
+        self.moves = moves
+
+    def fit(self, data) -> FABPS:
+        result = fit(self.model, data, criterion=self.criterion, max_states=self.max_states,
+                     restarts=self.restarts, seed=self.seed, max_iter=self.max_iter,
+                     tol=self.tol, moves=self.moves)
+        self.result_ = result
+        self.n_states_ = result.n_states
+        self.wfic_ = result.wfic
+        self.history_ = result.history
+        self.parameters_ = result.parameters()
+        return self
+
+    def _fitted(self) -> FitResult:
+        if not hasattr(self, "result_"):
+            raise FabdslError("This FABPS instance is not fitted yet; call fit(data) first")
+        return self.result_
+
+    def score(self, data) -> float:
+        """Observed-data log-likelihood of `data` under the fitted model."""
+        result = self._fitted()
+        return result.log_likelihood(load_data(data, result.model))

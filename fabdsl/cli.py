@@ -1,0 +1,162 @@
+"""The ``fabdsl`` command line: fit, simulate, check. A thin layer over `fabdsl.api`."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, api
+from .errors import FabdslError
+from .io.atomic import write_atomic
+from .result import read_result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "run"):
+        parser.print_help()
+        return 2
+    try:
+        return args.run(args) or 0
+    except FabdslError as exc:
+        print(f"fabdsl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fabdsl: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fabdsl",
+        description="Factorized Asymptotic Bayesian Policy Search for POMDPs. A model file "
+                    "is Python code and runs when loaded: use only files you trust.")
+    parser.add_argument("--version", action="version", version=f"fabdsl {__version__}")
+    sub = parser.add_subparsers(metavar="COMMAND")
+
+    p = sub.add_parser("fit", help="fit a model to data and select the number of states")
+    p.add_argument("model", metavar="MODEL", help="model file (.py)")
+    p.add_argument("data", metavar="DATA", help="data file (.npz)")
+    p.add_argument("--out", "-o", metavar="RESULT", help="write the result file (.json)")
+    p.add_argument("--max-states", type=int, metavar="K", help="start from K states")
+    p.add_argument("--criterion", choices=["wfic", "fic", "ml"], default="wfic")
+    p.add_argument("--restarts", type=int, default=3, metavar="R")
+    p.add_argument("--seed", type=int, default=0, metavar="S")
+    p.add_argument("--max-iter", type=int, default=300, metavar="N")
+    p.add_argument("--tol", type=float, default=1e-7, metavar="X",
+                   help="relative change of the criterion that counts as converged")
+    p.add_argument("--no-moves", action="store_true",
+                   help="FAB shrinkage only: no delete or merge moves")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress and no summary")
+    p.set_defaults(run=run_fit)
+
+    p = sub.add_parser("simulate", help="simulate data from a model with given parameters")
+    p.add_argument("model", metavar="MODEL")
+    p.add_argument("--params", required=True, metavar="JSON",
+                   help="parameters: a truth file or a result file")
+    p.add_argument("--n", type=int, required=True, help="number of sequences")
+    p.add_argument("--T", type=int, required=True, help="steps per sequence")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--record-rewards", action="store_true",
+                   help="also write the rewards of the true states as 'rewards'")
+    p.add_argument("-o", "--out", required=True, metavar="DATA", help="output .npz")
+    p.set_defaults(run=run_simulate)
+
+    p = sub.add_parser("check", help="compile a model and print what was derived")
+    p.add_argument("model", metavar="MODEL")
+    p.set_defaults(run=run_check)
+    return parser
+
+
+class Progress:
+    """One status line on stderr: rewritten in place on a terminal, else every 10 s."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.every = 0.2 if self.tty else 10.0
+        self.last = 0.0
+        self.shown = False
+
+    def __call__(self, state) -> None:
+        now = time.monotonic()
+        if now - self.last < self.every:
+            return
+        self.last = now
+        moves = sum(1 for h in state.history if h.get("event") == "move")
+        stage = state.history[-1].get("stage", "") if state.history else ""
+        line = (f"{stage:<22.22} iter {state.n_iter:>4}  K={state.K:<2} "
+                f"criterion {state.wfic:>14.3f}  accepted moves {moves}")
+        if self.tty:
+            self.stream.write("\r" + line)
+            self.shown = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def run_fit(args) -> int:
+    if args.max_states is not None and args.max_states < 1:
+        raise FabdslError(f"--max-states {args.max_states}: expected an integer of at least 1")
+    model = api.load_model(args.model)
+    data = api.load_data(args.data, model)
+    if args.out:
+        _check_writable(args.out, "result file")
+    progress = None if args.quiet else Progress()
+    try:
+        result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,
+                         restarts=args.restarts, seed=args.seed, max_iter=args.max_iter,
+                         tol=args.tol, moves=not args.no_moves, progress=progress)
+    finally:
+        if progress is not None:
+            progress.close()
+    if args.out:
+        result.save(args.out)
+    if not args.quiet:
+        print(result.summary())
+        if args.out:
+            print(f"result written to {args.out}")
+    return 0
+
+
+def run_simulate(args) -> int:
+    model = api.load_model(args.model)
+    params = read_result(args.params)
+    arrays = api.simulate(model, params, n=args.n, T=args.T, seed=args.seed,
+                          record_rewards=args.record_rewards)
+    arrays["seed"] = np.array(args.seed)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="data file")
+    print(f"wrote {args.n} sequences of {args.T} steps to {args.out}")
+    return 0
+
+
+def run_check(args) -> int:
+    model = api.load_model(args.model)
+    print(model.describe())
+    return 0
+
+
+def _check_writable(path, what):
+    p = Path(path)
+    if p.exists() and p.is_dir():
+        raise FabdslError(f"{what} {p} is a folder")
+    if not (p.parent if str(p.parent) else Path(".")).is_dir():
+        raise FabdslError(f"{what} {p} cannot be written: the folder {p.parent} does not exist")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

@@ -1,0 +1,169 @@
+"""The outcome of a fit: selected model, criterion trace and the result file (spec §7)."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .engine.fabps import Engine, FitOptions, PathState
+from .errors import FabdslError
+from .io.atomic import write_atomic
+from .io.params import params_from_json, params_to_json
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class FitResult:
+    """A fitted model. Read the selection from the attributes; `save` writes the result file.
+
+    Attributes
+    ----------
+    n_states : int
+        Selected number of hidden states K.
+    wfic : float
+        Final value of the criterion (wFIC, FIC, or the plain ML objective).
+    history : list of dict
+        One entry per iteration of the kept search path: ``iteration``, ``wfic``,
+        ``n_states``, ``stage``; `events` holds the shrinkages and accepted moves.
+    """
+
+    model: object  # CompiledModel
+    criterion: str
+    seed: int
+    options: dict
+    states: np.ndarray
+    params: dict
+    q: np.ndarray = field(repr=False)
+    wfic: float
+    converged: bool
+    n_iter: int
+    history: list
+    events: list
+    restarts: list
+    train_log_likelihood: float
+    seconds: float
+    weights: dict
+    data_info: dict
+
+    @property
+    def n_states(self) -> int:
+        return len(self.states)
+
+    @property
+    def state_values(self) -> np.ndarray:
+        return self.model.values[self.states]
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        return self.q.sum(axis=(0, 1))
+
+    def log_likelihood(self, data=None) -> float:
+        """Observed-data log-likelihood of the fitted model on `data` (default: training data)."""
+        if data is None:
+            return self.train_log_likelihood
+        return model_log_likelihood(self.model, data, self.states, self.params)
+
+    def parameters(self) -> dict:
+        """`states`, `transition` and `initial` as in the result file."""
+        return params_to_json(self.model, self.states, self.params, self.occupancy)
+
+    def to_dict(self) -> dict:
+        out = {
+            "format_version": FORMAT_VERSION,
+            "fabdsl_version": __version__,
+            "model": {"name": self.model.name, "source_hash": self.model.source_hash,
+                      "state_values": self.model.values.tolist()},
+            "criterion": self.criterion,
+            "seed": self.seed,
+            "options": self.options,
+            "n_states": self.n_states,
+            "wfic": self.wfic,
+            "log_likelihood": self.train_log_likelihood,
+            "converged": self.converged,
+            "n_iter": self.n_iter,
+            "seconds": self.seconds,
+            "weights": self.weights,
+            "data": self.data_info,
+            **self.parameters(),
+            "restarts": self.restarts,
+            "events": self.events,
+            "history": self.history,
+        }
+        return _finite(out)
+
+    def save(self, path: str | Path) -> None:
+        """Write the result file atomically."""
+        text = json.dumps(self.to_dict(), indent=1)
+        write_atomic(path, lambda fh: fh.write(text.encode()), what="result file")
+
+    def summary(self) -> str:
+        lines = [
+            f"model {self.model.name!r}, criterion {self.criterion}, seed {self.seed}, "
+            f"{len(self.restarts)} restart(s)",
+            f"selected K = {self.n_states}   {self.criterion} {self.wfic:.2f}   log-likelihood "
+            f"{self.train_log_likelihood:.2f}   {self.n_iter} iterations   {self.seconds:.2f} s"
+            + ("" if self.converged else "   (not converged: raise --max-iter)"),
+        ]
+        params = self.parameters()
+        lines.append(f"{'state':>6} {'value':>7} {'occupancy':>10}  parameters")
+        for k, row in enumerate(params["states"]):
+            fams = "  ".join(
+                f"{role}: " + " ".join(f"{n}={_fmt(v)}" for n, v in row[role].items())
+                for role in ("policy", "observation") if row.get(role)
+            )
+            lines.append(f"{k + 1:>6} {row['value']:>7g} {row['occupancy']:>10.1f}  {fams}")
+        trans = params["transition"]
+        lines.append(f"transition ({trans['family']}): {_fmt(trans['probs'])}")
+        moves = [e for e in self.events if e.get("event") == "move"]
+        if moves:
+            lines.append("accepted moves: " + "; ".join(
+                f"{m['move']} ({m['wfic_after'] - m['wfic_before']:+.1f})" for m in moves))
+        return "\n".join(lines)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, list):
+        return "[" + " ".join(_fmt(v) for v in value) + "]"
+    return f"{value:.4g}"
+
+
+def _finite(obj):
+    """JSON has no NaN or infinity: write them as null."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def model_log_likelihood(compiled, data, states, params) -> float:
+    """Observed-data log-likelihood of `data` under the given parameters."""
+    engine = Engine(compiled.bind(data), FitOptions(criterion="ml"))
+    state = PathState(np.asarray(states), params, np.zeros(data.mask.shape + (len(states),)))
+    return engine.log_likelihood(state)
+
+
+def read_result(path: str | Path, compiled=None) -> dict:
+    """A result file's content; with `compiled`, also its (states, params) for that model."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FabdslError(f"result file {path}: no such file") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise FabdslError(f"result file {path}: not a readable JSON file ({exc})") from None
+    if not isinstance(obj, dict) or "states" not in obj:
+        raise FabdslError(f"result file {path}: expected an object with 'states'")
+    if compiled is not None:
+        obj["_parsed"] = params_from_json(compiled, obj, f"result file {path}")
+    return obj
