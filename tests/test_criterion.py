@@ -18,7 +18,6 @@ from scipy.stats import norm
 import fabdsl as fd
 from fabdsl.compiler.model import compile_model
 from fabdsl.engine.fabps import Engine, FitOptions
-from fabdsl.engine.weights import reward_to_go
 from fabdsl.io.data import dataset_from_arrays
 
 DISCOUNT = 0.8
@@ -234,16 +233,17 @@ CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("kind,K_max,criterion,states", CONFIGS)
-def test_estep_and_criterion_match_enumeration(kind, K_max, criterion, states):
+@pytest.mark.parametrize("case", range(len(CONFIGS)))
+def test_estep_and_criterion_match_enumeration(case):
     """engine.estep's q and log Z, and engine.criterion, equal brute-force enumeration."""
+    kind, K_max, criterion, states = CONFIGS[case]
     cm, data, obs, act = build(kind, K_max)
     bm = cm.bind(data)
     engine = Engine(bm, FitOptions(criterion=criterion))
     states = np.array(states)
     K = len(states)
     values = cm.values[states]
-    rng = np.random.default_rng(hash((kind, criterion, K)) % 2**32)
+    rng = np.random.default_rng(100 + case)
     mask = data.mask
     q_prev = rng.dirichlet(np.ones(K), size=(len(LENGTHS), T)) * mask[..., None]
 
@@ -285,12 +285,9 @@ def test_estep_and_criterion_match_enumeration(kind, K_max, criterion, states):
 
 
 @pytest.mark.parametrize("kind", ["nearest", "tabular"])
-def test_fab_factor_normalisers_do_not_leak(kind):
-    """Spec §4: the FAB tilt changes q, but the reported criterion is the exact wFIC.
-
-    At q_prev equal to the posterior itself the tangent touches, so evaluating with
-    penalise=True or with the tilt dropped must differ only through q.
-    """
+def test_criterion_of_untilted_posterior(kind):
+    """The criterion is exact for any chain posterior, here the untilted one (no FAB factor):
+    E_q[log p*] + H(q) by enumeration minus the spec penalties at that q."""
     cm, data, obs, act = build(kind, 3)
     engine = Engine(cm.bind(data), FitOptions(criterion="fic"))
     states = np.arange(3)
@@ -299,10 +296,40 @@ def test_fab_factor_normalisers_do_not_leak(kind):
     w = engine.weights(states, None)
     logs = engine.emission_logs(states, params)
     q_plain, stats, H, _ = engine.estep(states, params, logs, w, None, penalise=False)
-    value_plain = engine.criterion(states, q_plain, w, H, stats, params, logs)
-    _, _, value_bf = brute_force(kind, "ml", cm.values, obs, act, w, params, params, q_plain)
+    value = engine.criterion(states, q_plain, w, H, stats, params, logs)
+    q_bf, _, value_ml = brute_force(kind, "ml", cm.values, obs, act, w, params, params, None)
+    np.testing.assert_allclose(q_plain, q_bf, rtol=0, atol=1e-10)
     D_eta, D_lam, D_theta, groups = counts(kind, 3)
-    N, Ndep, W = occupancies(q_plain, w)
+    N, Ndep, W = occupancies(q_bf, w)
     pen = (np.sum(0.5 * D_eta * np.log(N)) + np.sum(0.5 * D_lam * np.log(Ndep))
            + np.sum(0.5 * D_theta * np.log(W)) + sum(0.5 * D * np.log(g) for D, g in groups))
-    assert value_plain == pytest.approx(value_bf - pen, rel=1e-10)
+    assert value == pytest.approx(value_ml - pen, rel=1e-10)
+
+
+@pytest.mark.parametrize("discount", [0.0, 0.5, 0.9])
+def test_recorded_reward_weights(discount):
+    """Spec §2 with recorded rewards: reward-to-go, shift by the minimum, mean 1."""
+    m = fd.Model("rec", states=fd.States(max=2), discount=discount)
+    a = m.action(fd.Real())
+    o = m.observation(fd.Real())
+    m.observe(o, fd.Normal(loc=m.state, scale=1))
+    m.act(a, fd.Normal())
+    m.reward("recorded")
+    cm = compile_model(m)
+    rng = np.random.default_rng(17)
+    n = len(LENGTHS)
+    rewards = rng.normal(size=(n, T))
+    data = dataset_from_arrays(cm, {"observations": rng.normal(size=(n, T)),
+                                    "actions": rng.normal(size=(n, T)),
+                                    "rewards": rewards, "lengths": LENGTHS})
+    engine = Engine(cm.bind(data), FitOptions(criterion="wfic"))
+    mask = data.mask
+    Q = np.zeros((n, T))
+    for i in range(n):
+        for t in range(int(LENGTHS[i])):
+            Q[i, t] = sum(discount ** (j - t) * rewards[i, j] for j in range(t, int(LENGTHS[i])))
+    ref = np.where(mask, Q - Q[mask].min(), 0.0)
+    ref /= ref[mask].mean()
+    q = rng.dirichlet(np.ones(2), size=(n, T)) * mask[..., None]
+    np.testing.assert_allclose(engine.weights(np.arange(2), q), ref, rtol=1e-12, atol=1e-12)
+    assert np.all(engine.weights(np.arange(2), q)[mask] >= 0)

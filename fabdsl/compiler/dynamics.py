@@ -120,7 +120,8 @@ class TabularTransition:
         if not self.by_action:
             probs = probs[None]
         if probs.shape != (self.n_actions, K, K):
-            raise ValueError(f"transition probs need shape {(self.n_actions, K, K)[1 - self.by_action:]}")
+            want = (self.n_actions, K, K)[1 - self.by_action:]
+            raise ValueError(f"transition probs need shape {want}")
         return {"probs": probs}
 
 

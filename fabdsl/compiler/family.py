@@ -25,7 +25,7 @@ from ..language.families import Family, Free
 from ..language.model import Variable
 from . import cache
 from .mstep import ClosedFormMStep, NumericalMStep, derive_closed_form
-from .symbolic import NoClosedForm, broadcast, lambdify
+from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)
 
@@ -192,7 +192,7 @@ class CompiledFamily:
         if solved is None:
             try:
                 solved = derive_closed_form(self.expr, self.free)
-            except NoClosedForm as exc:
+            except NoClosedFormError as exc:
                 solved = str(exc)
             cache.store(key, solved)
         if isinstance(solved, str):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
-import sympy as sp
 
 from ..errors import ModelError
 from ..io.data import Dataset
@@ -250,13 +249,6 @@ class BoundModel:
         table = broadcast(self.compiled._reward_fn(*args), shape)
         return np.sum(q * table, axis=-1) * self.mask
 
-    def state_rewards(self, values: np.ndarray) -> np.ndarray | None:
-        """(n, T, K) reward of each state at each step, for expression rewards."""
-        if self.compiled.reward_kind != "expression":
-            return None
-        args, shape = self._reward_args(values)
-        return broadcast(self.compiled._reward_fn(*args), shape) * self.mask[..., None]
-
 
 def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:
     """Compile a declaration; errors are `ModelError` naming `where`."""
@@ -264,5 +256,3 @@ def compile_model(model: Model, where: str = "model", source: str | None = None)
         raise ModelError(f"{where}: expected an fd.Model, got {type(model).__name__}")
     return CompiledModel(model, where, source)
 
-
-__all__ = ["CompiledModel", "BoundModel", "compile_model", "sp"]

@@ -14,13 +14,13 @@ import sympy as sp
 from scipy.optimize import minimize
 
 from ..language.constraints import simplex
-from .symbolic import NoClosedForm, broadcast, lambdify, split_statistics
+from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
 
 def derive_closed_form(expr: sp.Expr, free) -> tuple:
     """Solve the weighted stationary equations; returns ``(stats, S, objective, roots)``.
 
-    Raises `NoClosedForm` with the reason when no usable root exists.
+    Raises `NoClosedFormError` with the reason when no usable root exists.
     """
     symbols = [sym for p in free for sym in p.symbols]
     stats, coefs = split_statistics(expr, symbols)
@@ -38,7 +38,7 @@ def derive_closed_form(expr: sp.Expr, free) -> tuple:
     try:
         solutions = sp.solve(equations, unknowns, dict=True)
     except (NotImplementedError, ValueError) as exc:
-        raise NoClosedForm(f"sympy could not solve the stationary equations: {exc}") from None
+        raise NoClosedFormError(f"sympy could not solve the stationary equations: {exc}") from None
     roots = []
     for sol in solutions:
         if not all(sym in sol for sym in symbols):
@@ -48,7 +48,7 @@ def derive_closed_form(expr: sp.Expr, free) -> tuple:
             continue
         roots.append(tuple(values))
     if not roots:
-        raise NoClosedForm("the stationary equations have no explicit root")
+        raise NoClosedFormError("the stationary equations have no explicit root")
     return stats, S, objective, roots
 
 

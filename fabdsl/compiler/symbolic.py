@@ -9,7 +9,7 @@ import numpy as np
 import sympy as sp
 
 
-class NoClosedForm(Exception):
+class NoClosedFormError(Exception):
     """The log-density does not split into data x parameter terms, or its stationary
     equations have no usable solution; the reason is the message."""
 
@@ -26,7 +26,7 @@ def split_statistics(expr: sp.Expr, params: Sequence[sp.Symbol]):
     """Write ``expr = const + sum_m g_m(params) * h_m(data)``.
 
     Returns ``(stats, coefs)``: the distinct data parts h_m (any expression free of the
-    parameters) and their parameter coefficients g_m. Raises `NoClosedForm` when a term
+    parameters) and their parameter coefficients g_m. Raises `NoClosedFormError` when a term
     mixes data and parameters inside one factor (``|x - loc|``, say).
     """
     params = set(params)
@@ -40,7 +40,7 @@ def split_statistics(expr: sp.Expr, params: Sequence[sp.Symbol]):
             has_param = bool(factor.free_symbols & params)
             has_data = bool(factor.free_symbols - params)
             if has_param and has_data:
-                raise NoClosedForm(f"the factor {factor} mixes data and parameters")
+                raise NoClosedFormError(f"the factor {factor} mixes data and parameters")
             if has_param or factor.is_number:
                 param_part *= factor
             else:

@@ -43,12 +43,12 @@ def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
     opt = engine.opt
     accepted = []
     while state.K > 1:
-        candidates = [(f"delete state {engine.p.values[state.states[k]]:g}", delete(engine, state, k))
+        values = engine.p.values[state.states]
+        candidates = [(f"delete state {values[k]:g}", delete(engine, state, k))
                       for k in range(state.K)]
         if opt.merge:
             for k1, k2 in closest_pairs(engine, state, opt.finalists + 1):
-                label = (f"merge states {engine.p.values[state.states[k1]]:g}+"
-                         f"{engine.p.values[state.states[k2]]:g}")
+                label = f"merge states {values[k1]:g}+{values[k2]:g}"
                 candidates.append((label, merge(engine, state, k1, k2)))
         screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
                     for label, c in candidates]
