@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import sympy as sp
 from scipy.optimize import minimize
-from scipy.stats import laplace, norm  # noqa: F401
+from scipy.stats import norm
 
 import fabdsl as fd
 from fabdsl.compiler.family import CompiledFamily
@@ -263,9 +263,8 @@ def test_degenerate_states(kind, repeated, families):
         best["loc"] = np.full((1, width), repeated)
     if "scale" in got:
         loc0 = repeated if "loc" in got else VALUES[0]
-        spread = np.abs(repeated - loc0)
-        s_best = spread if kind.startswith("laplace") else spread
-        best["scale"] = np.full((1, width), max(s_best, FLOOR))
+        # RMS (Normal) and mean absolute (Laplace) deviation of a repeated value: |r - loc|
+        best["scale"] = np.full((1, width), max(abs(repeated - loc0), FLOOR))
     if "probs" in got:
         pb = np.full((1, 4), 1e-12)
         pb[0, int(repeated)] = 1.0
