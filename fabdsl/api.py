@@ -136,14 +136,13 @@ def _weights_info(model, bound, criterion) -> dict:
 
 
 def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
-             record_rewards: bool = False) -> dict[str, np.ndarray]:
-    """Simulate n sequences of T steps; `params` as in a truth or result file."""
+             record_rewards: bool = False, source: str = "parameters") -> dict[str, np.ndarray]:
+    """Simulate n sequences of T steps; `params` (a dict or a file path) as in a truth or
+    result file; `source` names a dict's origin in error messages."""
     model = load_model(model)
     if isinstance(params, (str, Path)):
-        params = read_result(params)
-        source = "parameters file"
-    else:
-        source = "parameters"
+        source = f"parameters file {params}"
+        params = read_result(params, what="parameters file")
     if n < 1 or T < 1:
         raise FabdslError(f"simulate needs n >= 1 and T >= 1, got n={n}, T={T}")
     states, values = params_from_json(model, params, source)

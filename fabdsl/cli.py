@@ -13,7 +13,6 @@ import numpy as np
 from . import __version__, api
 from .errors import FabdslError
 from .io.atomic import write_atomic
-from .result import read_result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,8 +131,7 @@ def run_fit(args) -> int:
 
 def run_simulate(args) -> int:
     model = api.load_model(args.model)
-    params = read_result(args.params)
-    arrays = api.simulate(model, params, n=args.n, T=args.T, seed=args.seed,
+    arrays = api.simulate(model, args.params, n=args.n, T=args.T, seed=args.seed,
                           record_rewards=args.record_rewards)
     arrays["seed"] = np.array(args.seed)
     buf = io.BytesIO()

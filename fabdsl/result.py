@@ -13,7 +13,7 @@ from . import __version__
 from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
 from .io.atomic import write_atomic
-from .io.params import params_from_json, params_to_json
+from .io.params import params_to_json
 
 FORMAT_VERSION = 1
 
@@ -153,17 +153,15 @@ def model_log_likelihood(compiled, data, states, params) -> float:
     return engine.log_likelihood(state)
 
 
-def read_result(path: str | Path, compiled=None) -> dict:
-    """A result file's content; with `compiled`, also its (states, params) for that model."""
+def read_result(path: str | Path, what: str = "result file") -> dict:
+    """The JSON object of a result file (or of a parameters file, `what` says which)."""
     path = Path(path)
     try:
-        obj = json.loads(path.read_text())
+        obj = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise FabdslError(f"result file {path}: no such file") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise FabdslError(f"result file {path}: not a readable JSON file ({exc})") from None
+        raise FabdslError(f"{what} {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FabdslError(f"{what} {path}: not a readable JSON file ({exc})") from None
     if not isinstance(obj, dict) or "states" not in obj:
-        raise FabdslError(f"result file {path}: expected an object with 'states'")
-    if compiled is not None:
-        obj["_parsed"] = params_from_json(compiled, obj, f"result file {path}")
+        raise FabdslError(f"{what} {path}: expected a JSON object with 'states'")
     return obj

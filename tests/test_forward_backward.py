@@ -79,6 +79,7 @@ CASES = [
     (3, 4, [4, 1, 2], True),
     (2, 5, [3, 5, 1], True),
     (1, 3, [3, 1], True),
+    (3, 1, [1, 1], False),  # T = 1: no transition at all
 ]
 
 
@@ -139,12 +140,32 @@ def test_marginals_consistent_with_pairs():
                                atol=1e-12)
 
 
+def _lse0(m):
+    """logsumexp over axis 0 of a (K, K) array (a lean scipy.special.logsumexp)."""
+    top = m.max(axis=0)
+    return top + np.log(np.exp(m - top).sum(axis=0))
+
+
 def _log_forward(log_e, log_p0, log_A):
-    """log p(o_1..T) of one sequence by a log-space (logsumexp) forward recursion."""
+    """log p(o_1..T) of one sequence by a log-space (logsumexp) forward recursion.
+
+    log_A is (K, K) for every step, or (T, K, K) per step (index 0 unused).
+    """
     la = log_p0 + log_e[0]
     for t in range(1, len(log_e)):
-        la = logsumexp(la[:, None] + log_A, axis=0) + log_e[t]
+        la = _lse0(la[:, None] + (log_A if log_A.ndim == 2 else log_A[t])) + log_e[t]
     return logsumexp(la)
+
+
+def test_log_forward_reference():
+    """The test's own log-space recursion agrees with enumeration on a short chain."""
+    rng = np.random.default_rng(2)
+    K, T = 3, 5
+    log_e = rng.normal(size=(1, T, K))
+    log_p0 = np.log(_random_stochastic(rng, (K,)))
+    A = _random_stochastic(rng, (1, T, K, K))
+    _, _, log_z_bf = _brute_force(log_e, log_p0, A, np.array([T]))
+    assert _log_forward(log_e[0], log_p0, np.log(A[0])) == pytest.approx(log_z_bf[0], abs=1e-12)
 
 
 def test_long_chain_no_underflow():
@@ -180,9 +201,6 @@ def test_long_chain_blocks_and_per_step_matrices():
         q, log_z = forward_backward(log_e, log_p0, lambda t0, t1: A[:, t0:t1], np.array([T]))
     finally:
         fb.BLOCK_BYTES = old
-    la = log_p0 + log_e[0, 0]
-    for t in range(1, T):
-        la = logsumexp(la[:, None] + np.log(A[0, t]), axis=0) + log_e[0, t]
-    reference = logsumexp(la)
+    reference = _log_forward(log_e[0], log_p0, np.log(A[0]))
     assert abs(log_z[0] - reference) <= 1e-10 * abs(reference)
     np.testing.assert_allclose(q.sum(axis=-1), 1.0, rtol=0, atol=1e-10)

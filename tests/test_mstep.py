@@ -161,9 +161,8 @@ def test_closed_form_matches_scipy(kind, families):
     ref = reference_fit(ref_kind, ref_logpdf, x, weights, VALUES)
     assert set(got) == set(ref)
     for name in ref:
-        assert got[name].shape == ref[name].shape or got[name].shape == (len(VALUES), 1)
-        np.testing.assert_allclose(np.asarray(got[name]).reshape(ref[name].shape), ref[name],
-                                   rtol=1e-5, atol=1e-6, err_msg=name)
+        assert np.shape(got[name]) == ref[name].shape
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-5, atol=1e-6, err_msg=name)
     obj_got = objective(ref_logpdf, x, weights, VALUES, got)
     obj_ref = objective(ref_logpdf, x, weights, VALUES, ref)
     # the closed form is the exact maximiser: never below the numerical one
@@ -214,25 +213,24 @@ def test_numerical_laplace_matches_scipy():
 
 # ---- degenerate states ---------------------------------------------------------------
 DEGENERATE = {
-    **{k: v for k, v in CLOSED.items()},
+    **CLOSED,
     "laplace_free": (lambda: compile_family(fd.Laplace(loc=fd.free(), scale=fd.free(fd.positive))),
                      laplace_free),
 }
+# 0.5 is VALUES[0]: zero spread around the state value for the loc=s families
+REPEATED = [0.0, 0.5, 0.1, 7.7]
+CASES = [(kind, r) for kind in DEGENERATE if kind != "categorical" for r in REPEATED]
+CASES += [("categorical", 0.0), ("categorical", 3.0)]
 
 
-@pytest.mark.parametrize("repeated", [0.0, 1.0, 0.1, 7.7])
-@pytest.mark.parametrize("kind", list(DEGENERATE))
-def test_degenerate_states(kind, repeated, families):
-    """State 0 puts all its weight on one repeated action, state 2 has no weight at all:
-    parameters stay finite, scales at least the floor, and state 0's fit is the
-    constrained maximiser (location at the repeated value, scale at the floor)."""
+def degenerate_fit(kind, repeated, families):
+    """Fit with state 0 all on one repeated action, state 1 ordinary, state 2 no weight,
+    from a stale previous fit far from this data (as after an earlier iteration)."""
     fam = families[kind] if kind in families else DEGENERATE[kind][0]()
-    ref_logpdf = DEGENERATE[kind][1]
     rng = np.random.default_rng(77)
     N = 60
     width = 2 if kind == "normal_dim2" else 1
     if kind == "categorical":
-        repeated = float(int(repeated) % 4)
         x = rng.integers(0, 4, size=(N, 1)).astype(float)
     else:
         x = rng.normal(size=(N, width)) + 1.0
@@ -240,7 +238,6 @@ def test_degenerate_states(kind, repeated, families):
     weights = np.zeros((N, 3))
     weights[:20, 0] = rng.uniform(0.2, 2.0, size=20)
     weights[20:, 1] = rng.uniform(0.2, 2.0, size=N - 20)
-    # a stale previous fit far from this data, as after an earlier iteration
     prev = fam.initial_params(x, weights, FLOOR)
     for name in prev:
         if name == "loc":
@@ -249,6 +246,14 @@ def test_degenerate_states(kind, repeated, families):
             prev[name] = np.full_like(prev[name], 3.0)
     with np.errstate(all="ignore"):
         got = fam.fit(x, weights, VALUES, prev, FLOOR)
+    return fam, x, weights, got
+
+
+@pytest.mark.parametrize("kind,repeated", CASES)
+def test_degenerate_state_is_finite(kind, repeated, families):
+    """Identical actions or zero total weight: finite parameters, scales at least the floor."""
+    fam, x, weights, got = degenerate_fit(kind, repeated, families)
+    assert set(got) == {p.name for p in fam.free}
     for name, arr in got.items():
         assert np.all(np.isfinite(arr)), (name, arr)
     if "scale" in got:
@@ -256,8 +261,18 @@ def test_degenerate_states(kind, repeated, families):
     if "probs" in got:
         p = np.asarray(got["probs"])
         assert np.all(p >= 0) and np.allclose(p.sum(axis=1), 1.0)
-    obj = objective(ref_logpdf, x, weights[:, :1], VALUES[:1], {n: a[:1] for n, a in got.items()})
-    # the best admissible point for state 0
+    dens = fam.log_density(x, VALUES, got)
+    assert np.all(np.isfinite(dens))
+
+
+@pytest.mark.parametrize("kind,repeated", CASES)
+def test_degenerate_state_fit_is_constrained_maximiser(kind, repeated, families):
+    """The state whose weight sits on one repeated action gets the best admissible fit:
+    location at that value, scale at the floor (or |value - loc| for loc=s), all mass on
+    that category; not the stale previous parameters."""
+    fam, x, weights, got = degenerate_fit(kind, repeated, families)
+    ref_logpdf = DEGENERATE[kind][1]
+    width = x.shape[1]
     best = {}
     if "loc" in got:
         best["loc"] = np.full((1, width), repeated)
@@ -269,5 +284,24 @@ def test_degenerate_states(kind, repeated, families):
         pb = np.full((1, 4), 1e-12)
         pb[0, int(repeated)] = 1.0
         best["probs"] = pb / pb.sum()
+    first = {n: np.asarray(a)[:1] for n, a in got.items()}
+    if fam.mstep.kind == "numerical":  # an iterative optimum: compare the parameters
+        for name in best:
+            np.testing.assert_allclose(first[name], best[name], rtol=1e-6, atol=1e-6)
+        return
+    obj = objective(ref_logpdf, x, weights[:, :1], VALUES[:1], first)
     obj_best = objective(ref_logpdf, x, weights[:, :1], VALUES[:1], best)
-    assert obj[0] >= obj_best[0] - 1e-6 * abs(obj_best[0]), (got, best)
+    assert obj[0] >= obj_best[0] - 1e-9 * abs(obj_best[0]), (first, best)
+
+
+def test_categorical_category_absent_from_data(families):
+    """A declared category that no step uses: the MLE is the weighted frequencies
+    (zero for the absent category), not the previous (initial uniform) probabilities."""
+    fam = families["categorical"]
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 3, size=(100, 1)).astype(float)  # category 3 never occurs
+    weights = rng.uniform(size=(100, 3))
+    got = fam.fit(x, weights, VALUES, fam.initial_params(x, weights, FLOOR), FLOOR)
+    freq = np.stack([np.bincount(x[:, 0].astype(int), weights=weights[:, k], minlength=4)
+                     for k in range(3)]) / weights.sum(axis=0)[:, None]
+    np.testing.assert_allclose(got["probs"], freq, atol=1e-9)

@@ -80,6 +80,14 @@ class ClosedFormMStep:
         return out
 
     def __call__(self, x, weights, values, previous, floor):
+        """Per state, the best root after projection onto the constraints.
+
+        A maximum on the boundary (an unseen category, a zero variance) makes the raw root
+        infeasible or its objective NaN (0 log 0); projecting it (probability floor,
+        scale floor) gives the admissible point the M-step should return. A state whose
+        root is undefined (no weight at all: 0 / 0 in a real parameter) keeps its previous
+        parameters.
+        """
         fam = self.fam
         K = weights.shape[1]
         shape = (K, fam.width)
@@ -89,28 +97,14 @@ class ClosedFormMStep:
         best_obj = np.full(shape, -np.inf)
         with np.errstate(all="ignore"):
             for root_fn in self._root_fns:
-                cand = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv)]
-                ok = self._feasible(cand)
+                raw = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv)]
+                cand = fam.symbol_arrays(fam.project(fam.params_from_symbols(raw), floor))
+                ok = np.all([np.isfinite(c) for c in cand], axis=0)
                 obj = broadcast(self._objective_fn(*S_vals, sv, *cand), shape)
-                obj = np.where(np.isfinite(obj), obj, -np.inf)
-                take = ok & (obj > best_obj)
+                take = ok & np.isfinite(obj) & (obj > best_obj)
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)
         return fam.project(fam.params_from_symbols(best), floor)
-
-    def _feasible(self, cand):
-        fam = self.fam
-        ok = np.ones(cand[0].shape, dtype=bool)
-        i = 0
-        for p in fam.free:
-            n = 1 if p.size is None else p.size
-            block = cand[i : i + n]
-            i += n
-            if p.size is None:
-                ok &= p.constraint.feasible(block[0])
-            else:
-                ok &= p.constraint.feasible(np.stack(block, axis=-1))
-        return ok
 
 
 class NumericalMStep:
@@ -141,24 +135,38 @@ class NumericalMStep:
         return params
 
     def __call__(self, x, weights, values, previous, floor):
+        """One L-BFGS run per state: the objective separates, and a state that stalls on a
+        kink (|x - loc|) must not stop the others."""
         fam = self.fam
-        N, K = weights.shape
-        total = weights.sum()
-        if not total > 0:
-            return previous
-        xb, sb = x[:, None, :], values[None, :, None]
-        shape = (N, K, fam.width)
-        wts = weights[:, :, None]
+        start = fam.project(previous, floor)
+        out = {name: np.array(v, dtype=float) for name, v in start.items()}
+        for k in range(weights.shape[1]):
+            w = weights[:, k]
+            used = w > 0
+            if not w.sum() > 0:
+                continue  # no data: keep the previous parameters
+            row = {name: v[k : k + 1] for name, v in start.items()}
+            fitted = self._fit_state(x[used], w[used], values[k : k + 1], row, floor)
+            for name, v in fitted.items():
+                out[name][k] = v[0]
+        return fam.project(out, floor)
+
+    def _fit_state(self, x, w, value, start, floor):
+        fam = self.fam
+        total = w.sum()
+        xb, sb = x[:, None, :], value[None, :, None]
+        shape = (len(x), 1, fam.width)
+        wts = w[:, None, None]
 
         def objective(u):
-            params = self._unpack(u, K)
+            params = self._unpack(u, 1)
             args = [a[None] for a in fam.symbol_arrays(params)]
             with np.errstate(all="ignore"):
                 f = broadcast(fam._logpdf(xb, sb, *args), shape)
-                value = -np.sum(wts * f) / total
+                value_ = -np.sum(wts * f) / total
                 grads = [-np.sum(wts * broadcast(g, shape), axis=0) / total
                          for g in self._grad_fn(xb, sb, *args)]
-            if not np.isfinite(value):
+            if not np.isfinite(value_):
                 return 1e300, np.zeros_like(u)
             pieces, i = [], 0
             for p in fam.free:
@@ -166,10 +174,8 @@ class NumericalMStep:
                 g = grads[i] if p.size is None else np.concatenate(grads[i : i + n], axis=1)
                 i += n
                 pieces.append(p.constraint.pullback(np.asarray(params[p.name]), g).ravel())
-            grad = np.nan_to_num(np.concatenate(pieces))
-            return value, grad
+            return value_, np.nan_to_num(np.concatenate(pieces))
 
-        start = fam.project(previous, floor)
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
-                       options={"maxiter": 200, "gtol": 1e-9})
-        return fam.project(self._unpack(res.x, K), floor)
+                       options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
+        return self._unpack(res.x, 1)

@@ -69,6 +69,13 @@ class Engine:
         self.n_steps = int(self.mask.sum())
         self._fixed_w = None
 
+    @property
+    def weights_refreshed(self) -> bool:
+        """Weights follow the posterior (a state-dependent reward under wfic)."""
+        p = self.p
+        return (self.opt.criterion == "wfic" and p.has_policy and p.has_reward
+                and p.reward_depends_on_state)
+
     # ---- weights and penalties ------------------------------------------------------------
     def weights(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Step weights (n, T): reward-based under wfic, all 1 under fic and ml."""
@@ -209,8 +216,11 @@ class Engine:
             previous = state.wfic
             state = PathState(state.states, params, q, logs, value, False, state.n_iter + 1,
                               state.history)
-            state.history.append({"iteration": state.n_iter, "wfic": value,
-                                  "n_states": state.K, "stage": tag})
+            entry = {"iteration": state.n_iter, "wfic": value, "n_states": state.K,
+                     "stage": tag}
+            if self.weights_refreshed:
+                entry["weights_from_iteration"] = state.n_iter - 1  # its posterior made w
+            state.history.append(entry)
             if self.progress is not None:
                 self.progress(state)
             if np.isfinite(previous) and abs(value - previous) <= self.opt.tol * abs(value):

@@ -22,9 +22,12 @@ def load_model_file(path: str | Path):
     where = f"model file {path}"
     if not path.exists():
         raise ModelError(f"{where}: no such file")
-    if path.suffix != ".py":
+    if path.suffix != ".py" or not path.is_file():
         raise ModelError(f"{where}: expected a Python file ending in .py")
-    source = path.read_text()
+    try:
+        source = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{where}: cannot be read as UTF-8 Python source ({exc})") from None
     name = f"_fabdsl_model_{abs(hash(str(path.resolve())))}"
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
@@ -35,7 +38,9 @@ def load_model_file(path: str | Path):
         raise ModelError(f"{where}: {exc}") from None
     except Exception as exc:
         tb = traceback.extract_tb(exc.__traceback__)
-        line = next((f.lineno for f in reversed(tb) if f.filename == str(path)), None)
+        here = str(path.resolve())
+        line = next((f.lineno for f in reversed(tb)
+                     if str(Path(f.filename).resolve()) == here), None)
         at = f" (line {line})" if line else ""
         raise ModelError(
             f"{where} failed to import{at}: {type(exc).__name__}: {exc}"

@@ -34,7 +34,10 @@ def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -
         row = {"value": float(v)}
         if occupancy is not None:
             row["occupancy"] = float(occupancy[k])
-        for i, (role, fam) in enumerate(f for f in fams if f[1] is not None):
+        present = [f for f in fams if f[1] is not None]
+        for role, _ in fams:  # every state object has both keys (spec §7)
+            row[role] = {}
+        for i, (role, fam) in enumerate(present):
             row[role] = family_params_to_json(fam, params["emissions"][i], k)
         rows.append(row)
     trans = compiled._transition_for(None)
