@@ -15,7 +15,7 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     """
     values = compiled.values[states]
     K = len(states)
-    trans = compiled._transition_for(None)
+    trans = compiled.transition_piece()
     fams = compiled.families
     p0 = params["initial"]["probs"]
     s = _categorical(rng, np.broadcast_to(p0, (n, K)))

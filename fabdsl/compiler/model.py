@@ -86,16 +86,25 @@ class CompiledModel:
 
     def counts(self) -> dict:
         """Free-parameter counts as sympy expressions of K (per state and global)."""
-        trans = self._transition_for(None)
-        per_state_trans, global_trans = trans.count_expr(K_SYMBOL)
-        init = InitialDistribution(self.declaration.initial_distribution, self.n_max, 1, self.where)
+        per_state_trans, global_trans = self.transition_piece().count_expr(K_SYMBOL)
+        init = self.initial_piece()
         out = {"observation": self.observation.count, "transition": per_state_trans,
                "global transition": global_trans, "global initial": init.count_expr(K_SYMBOL)}
         if self.policy is not None:
             out["policy"] = self.policy.count
         return out
 
-    def _transition_for(self, data: Dataset | None):
+    def initial_piece(self, n_sequences: int = 1) -> InitialDistribution:
+        """The initial distribution, for `n_sequences` first steps."""
+        return InitialDistribution(self.declaration.initial_distribution, self.n_max,
+                                   n_sequences, self.where)
+
+    def transition_piece(self, data: Dataset | None = None):
+        """The transition family, bound to the previous actions of `data` (if given).
+
+        Without data it still converts parameters and gives next-state probabilities
+        from explicit actions (`step_probs`), as simulation needs.
+        """
         spec = self.declaration.transition_spec
         act = self.declaration.variables.get("action")
         if isinstance(spec, NearestRank):
@@ -203,9 +212,8 @@ class BoundModel:
         if compiled.policy is not None:
             emissions.append(BoundEmission(compiled.policy, data.actions, self.mask, True))
         self.emissions = emissions
-        self.transition = compiled._transition_for(data)
-        self.initial = InitialDistribution(compiled.declaration.initial_distribution,
-                                           compiled.n_max, data.n_sequences, compiled.where)
+        self.transition = compiled.transition_piece(data)
+        self.initial = compiled.initial_piece(data.n_sequences)
         self.discount = compiled.discount
         self.weight_options = compiled.weights
         self._fixed_rewards = self._rewards_without_state()

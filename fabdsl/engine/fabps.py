@@ -14,6 +14,7 @@ import numpy as np
 
 from .criterion import PenaltyTerm, fab_log_factor, penalty
 from .forward_backward import forward_backward
+from .problem import Problem
 from .weights import reward_to_go, transform
 
 CRITERIA = ("wfic", "fic", "ml")
@@ -58,7 +59,7 @@ class PathState:
 class Engine:
     """Runs FABPS on a bound problem."""
 
-    def __init__(self, problem, options: FitOptions, progress=None):
+    def __init__(self, problem: Problem, options: FitOptions, progress=None):
         if options.criterion not in CRITERIA:
             raise ValueError(f"criterion must be one of {CRITERIA}, got {options.criterion!r}")
         self.p = problem

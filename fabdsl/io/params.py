@@ -40,11 +40,7 @@ def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -
         for i, (role, fam) in enumerate(present):
             row[role] = family_params_to_json(fam, params["emissions"][i], k)
         rows.append(row)
-    trans = compiled._transition_for(None)
-    from ..compiler.dynamics import InitialDistribution
-
-    init = InitialDistribution(compiled.declaration.initial_distribution, compiled.n_max, 1,
-                               compiled.where)
+    trans, init = compiled.transition_piece(), compiled.initial_piece()
     return {"states": rows, "transition": trans.to_json(params["transition"]),
             "initial": init.to_json(params["initial"])}
 
@@ -64,8 +60,6 @@ def params_from_json(compiled, obj: dict, source: str) -> tuple[np.ndarray, dict
 
 
 def _params_from_json(compiled, obj, source):
-    from ..compiler.dynamics import InitialDistribution
-
     rows = obj["states"]
     if not isinstance(rows, list) or not rows:
         raise FabdslError(f"{source}: 'states' must be a non-empty list")
@@ -108,10 +102,8 @@ def _params_from_json(compiled, obj, source):
                 )
             params[p.name] = arr
         emissions.append(params)
-    trans = compiled._transition_for(None)
+    trans, init = compiled.transition_piece(), compiled.initial_piece()
     transition = trans.from_json(obj["transition"], K)
-    init = InitialDistribution(compiled.declaration.initial_distribution, compiled.n_max, 1,
-                               compiled.where)
     initial = (init.from_json(obj["initial"], K) if "initial" in obj
                else init.init_params(K, states))
     return states, {"emissions": emissions, "transition": transition, "initial": initial}

@@ -1,0 +1,89 @@
+"""What the engine needs from a model bound to data: the hooks, and nothing family-specific.
+
+The compiler (`fabdsl.compiler.model.BoundModel`) implements these protocols; the engine
+(`fabps.Engine`) uses nothing else. Parameters are plain dicts of arrays whose first axis
+is the state (for emissions) and are opaque to the engine.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Emission(Protocol):
+    """One factor of the per-step emission: an observation family or a policy."""
+
+    role: str
+    weighted: bool  # the reward weight is an exponent on this factor (the policy)
+    observed: np.ndarray  # (n, T) bool: steps this factor explains
+
+    def n_free(self) -> int:
+        """Free parameters per state (D of its wFIC penalty)."""
+
+    def log_density(self, params: dict, values: np.ndarray) -> np.ndarray:
+        """(n, T, K) log-density at each step and state, 0 where not `observed`."""
+
+    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None) -> dict:
+        """Weighted MLE per state from (n, T, K) weights (q, or w q for a policy)."""
+
+    def restrict(self, params: dict, keep: np.ndarray) -> dict:
+        """Parameters of the states `keep` (positions)."""
+
+
+class Transition(Protocol):
+    """p(s_t | s_{t-1}, a_{t-1}) with its sufficient statistics."""
+
+    def n_free_per_state(self, K: int) -> int: ...
+
+    def global_groups(self, K: int) -> list[tuple[int, float]]:
+        """(D_g, N_g) of each global parameter group, penalised (D_g / 2) log N_g."""
+
+    def init_params(self, K: int, values: np.ndarray) -> dict: ...
+
+    def matrices(self, params: dict, values: np.ndarray, t0: int, t1: int) -> np.ndarray:
+        """(n or 1, t1 - t0 or 1, K, K) transition probabilities into steps t0..t1-1."""
+
+    def new_stats(self, K: int) -> np.ndarray: ...
+
+    def accumulate(self, stats: np.ndarray, t0: int, t1: int, xi: np.ndarray) -> None:
+        """Add the pairwise posteriors (n, t1 - t0, K, K) of the last `matrices` block."""
+
+    def mstep(self, stats: np.ndarray, values: np.ndarray) -> dict: ...
+
+    def expected_loglik(self, stats: np.ndarray, params: dict) -> float: ...
+
+    def restrict(self, params: dict, keep: np.ndarray) -> dict: ...
+
+
+class Initial(Protocol):
+    """p0 over the surviving states."""
+
+    def global_groups(self, K: int) -> list[tuple[int, float]]: ...
+
+    def init_params(self, K: int, states: np.ndarray) -> dict: ...
+
+    def log_probs(self, params: dict) -> np.ndarray: ...
+
+    def mstep(self, q_first: np.ndarray, params: dict) -> dict: ...
+
+    def restrict(self, params: dict, keep: np.ndarray) -> dict: ...
+
+
+class Problem(Protocol):
+    """A model bound to a data set."""
+
+    values: np.ndarray  # (K_max,) state values
+    lengths: np.ndarray  # (n,)
+    mask: np.ndarray  # (n, T) steps inside their sequence
+    emissions: list[Emission]
+    transition: Transition
+    initial: Initial
+    discount: float
+    has_policy: bool
+    has_reward: bool
+    reward_depends_on_state: bool
+
+    def step_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """(n, T) rewards: recorded, or expected under the posterior q."""
