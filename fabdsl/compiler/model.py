@@ -177,15 +177,21 @@ class BoundEmission:
         if fam.width != x.shape[-1]:  # non-elementwise family on a scalar column
             spread = spread[:1]
         self.floor = 1e-3 * spread
+        self._fixed_cache = (None, None)
 
     def n_free(self) -> int:
         return int(self.fam.count)
 
     def log_density(self, params, values) -> np.ndarray:
         """(n, T, K), zero where the step is padding or the value is missing."""
+        key = tuple(values.tolist())
+        if not self.fam.free and self._fixed_cache[0] == key:
+            return self._fixed_cache[1]  # a known density changes only with the state set
         n, T = self.observed.shape
         out = np.zeros((n, T, len(values)))
         out[self.observed] = self.fam.log_density(self.x, values, params)
+        if not self.fam.free:
+            self._fixed_cache = (key, out)
         return out
 
     def mstep(self, weights, values, previous) -> dict:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from .criterion import PenaltyTerm, fab_log_factor, penalty
 from .forward_backward import forward_backward
@@ -35,6 +36,7 @@ class FitOptions:
     merge: bool = True
     screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
     finalists: int = 2  # candidates run to convergence per search round
+    search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "kmeans"
 
 
@@ -198,8 +200,11 @@ class Engine:
         return small
 
     # ---- the iteration ------------------------------------------------------------------------
-    def iterate(self, state: PathState, max_iter: int, tag: str = "fab") -> PathState:
-        """FABPS iterations from `state` (its q is the previous posterior) until convergence."""
+    def iterate(self, state: PathState, max_iter: int, tag: str = "fab",
+                tol: float | None = None) -> PathState:
+        """FABPS iterations from `state` (its q is the previous posterior) until the relative
+        change of the criterion is at most `tol` (default: the fit's tolerance)."""
+        tol = self.opt.tol if tol is None else tol
         for _ in range(max_iter):
             w = self.weights(state.states, state.q)
             logs = state.logs or self.emission_logs(state.states, state.params)
@@ -224,7 +229,7 @@ class Engine:
             state.history.append(entry)
             if self.progress is not None:
                 self.progress(state)
-            if np.isfinite(previous) and abs(value - previous) <= self.opt.tol * abs(value):
+            if np.isfinite(previous) and abs(value - previous) <= tol * abs(value):
                 state.converged = True
                 break
         return state
@@ -271,12 +276,30 @@ def initial_posterior(problem, states, rng, method: str) -> np.ndarray:
     d2 = ((X[:, None, :] - centres[None]) ** 2).sum(-1)
     hard = np.zeros_like(d2)
     hard[np.arange(len(X)), d2.argmin(axis=1)] = 1.0
-    order = np.argsort(centres[:, 0])  # first feature: the observation
-    by_value = np.argsort(np.argsort(problem.values[states]))
-    hard = hard[:, order][:, by_value]
+    hard = hard[:, _match_clusters(problem, states, hard, centres)]
     q = np.zeros((n, T, K))
     q[mask] = 0.8 * hard + 0.2 * noise[mask]
     return q
+
+
+def _match_clusters(problem, states, hard, centres) -> np.ndarray:
+    """Column order that gives each state a cluster.
+
+    State values carry meaning when a family is known (``N(o; s, 1)``): clusters then go to
+    the states under which their steps are most likely (an optimal assignment). Without a
+    known family the values are labels, and clusters follow the first feature's order.
+    """
+    values = problem.values[states]
+    known = [e for e in problem.emissions if e.n_free() == 0]
+    if not known:
+        return np.argsort(centres[:, 0])[np.argsort(np.argsort(values))]
+    mask = problem.mask
+    loglik = sum(e.log_density({}, values)[mask] for e in known)  # (N, K)
+    score = hard.T @ loglik  # cluster c under state k
+    clusters, assigned = linear_sum_assignment(-score)
+    order = np.empty(len(values), dtype=int)
+    order[assigned] = clusters
+    return order
 
 
 def _step_features(problem):

@@ -53,7 +53,8 @@ def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
         screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
                     for label, c in candidates]
         screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
-        finals = [(label, engine.iterate(c, opt.max_iter, tag=label))
+        tol = max(opt.tol, opt.search_tol)
+        finals = [(label, engine.iterate(c, opt.max_iter, tag=label, tol=tol))
                   for label, c in screened[: opt.finalists]]
         label, best = max(finals, key=lambda lc: lc[1].wfic)
         if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
@@ -63,6 +64,8 @@ def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
         best.history.append(move)
         accepted.append(move)
         state = best
+    if accepted:  # finalists stopped at the search tolerance: finish at the fit's
+        state = engine.iterate(state, opt.max_iter, tag="polish")
     return state, accepted
 
 
