@@ -151,5 +151,8 @@ def test_accepted_moves_raise_the_criterion():
     assert moves[0]["wfic_before"] == before
     for prev, nxt in zip(moves, moves[1:], strict=False):
         assert nxt["wfic_before"] == prev["wfic_after"]
-    assert final.wfic == moves[-1]["wfic_after"] > before
+    # After the last move the kept state is polished from the search tolerance to the fit's.
+    assert moves[-1]["wfic_after"] > before
+    assert final.wfic == pytest.approx(moves[-1]["wfic_after"], rel=1e-4)
+    assert final.wfic == [h["wfic"] for h in final.history if "wfic" in h][-1]
     assert final.K == moves[-1]["n_states"] < state.K
