@@ -108,7 +108,8 @@ class ClosedFormMStep:
 
 
 class NumericalMStep:
-    """L-BFGS on the weighted log-likelihood, all states at once (the objective separates)."""
+    """L-BFGS on each state's weighted log-likelihood, in unconstrained coordinates, with
+    the gradient sympy derives from the log-density."""
 
     kind = "numerical"
 
@@ -124,14 +125,14 @@ class NumericalMStep:
             for p in self.fam.free
         ])
 
-    def _unpack(self, u, K):
+    def _unpack(self, u):
+        """One state's parameters, each (1, entries), from its unconstrained vector."""
         fam, params, i = self.fam, {}, 0
         for p in fam.free:
             cols = fam.width if p.size is None else p.size
             ucols = cols - 1 if p.constraint is simplex else cols
-            block = u[i : i + K * ucols].reshape(K, ucols)
-            i += K * ucols
-            params[p.name] = p.constraint.from_unconstrained(block)
+            params[p.name] = p.constraint.from_unconstrained(u[i : i + ucols].reshape(1, ucols))
+            i += ucols
         return params
 
     def __call__(self, x, weights, values, previous, floor):
@@ -146,12 +147,12 @@ class NumericalMStep:
             if not w.sum() > 0:
                 continue  # no data: keep the previous parameters
             row = {name: v[k : k + 1] for name, v in start.items()}
-            fitted = self._fit_state(x[used], w[used], values[k : k + 1], row, floor)
+            fitted = self._fit_state(x[used], w[used], values[k : k + 1], row)
             for name, v in fitted.items():
                 out[name][k] = v[0]
         return fam.project(out, floor)
 
-    def _fit_state(self, x, w, value, start, floor):
+    def _fit_state(self, x, w, value, start):
         fam = self.fam
         total = w.sum()
         xb, sb = x[:, None, :], value[None, :, None]
@@ -159,7 +160,7 @@ class NumericalMStep:
         wts = w[:, None, None]
 
         def objective(u):
-            params = self._unpack(u, 1)
+            params = self._unpack(u)
             args = [a[None] for a in fam.symbol_arrays(params)]
             with np.errstate(all="ignore"):
                 f = broadcast(fam._logpdf(xb, sb, *args), shape)
@@ -178,4 +179,4 @@ class NumericalMStep:
 
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
-        return self._unpack(res.x, 1)
+        return self._unpack(res.x)
