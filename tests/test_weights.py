@@ -1,0 +1,45 @@
+"""Reward-to-go and the weight transforms of spec §2, against explicit loops."""
+
+import numpy as np
+import pytest
+
+from fabdsl.engine.weights import reward_to_go, transform
+from fabdsl.errors import DataError
+
+
+def _loop_reward_to_go(r, lengths, beta):
+    Q = np.zeros_like(r)
+    for i, L in enumerate(lengths):
+        for t in range(L):
+            Q[i, t] = sum(beta ** (j - t) * r[i, j] for j in range(t, L))
+    return Q
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.5, 0.9])
+def test_reward_to_go_matches_the_definition(beta):
+    rng = np.random.default_rng(0)
+    lengths = np.array([6, 1, 4])
+    mask = np.arange(6)[None, :] < lengths[:, None]
+    r = rng.normal(size=(3, 6))
+    r_padded = np.where(mask, r, 99.0)  # padding must not leak in
+    assert np.allclose(reward_to_go(r_padded, mask, beta), _loop_reward_to_go(r, lengths, beta))
+
+
+def test_shift_exp_raw_and_normalisation():
+    mask = np.array([[True, True, True], [True, True, False]])
+    Q = np.array([[1.0, -2.0, 3.0], [0.5, 0.0, 7.0]])
+    w = transform(Q, mask, "shift", "none", 1.0)
+    assert np.allclose(w[mask], Q[mask] + 2.0) and w[1, 2] == 0
+    w = transform(Q, mask, "shift", "mean", 1.0)
+    assert np.isclose(w[mask].mean(), 1.0)
+    w = transform(Q, mask, "exp", "none", 2.0)
+    assert np.allclose(w[mask], np.exp((Q[mask] - 3.0) / 2.0))
+    with pytest.raises(DataError, match="sequence 0, step 1"):
+        transform(Q, mask, "raw", "mean", 1.0, source="data file x.npz")
+    assert np.allclose(transform(np.abs(Q), mask, "raw", "none", 1.0)[mask], np.abs(Q)[mask])
+
+
+def test_constant_reward_to_go_gives_unit_weights():
+    mask = np.ones((2, 3), dtype=bool)
+    w = transform(np.full((2, 3), 4.0), mask, "shift", "mean", 1.0)
+    assert np.allclose(w, 1.0)
