@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .compiler.model import CompiledModel, compile_model
-from .engine.fabps import CRITERIA, Engine, FitOptions
+from .engine.fabps import CRITERIA, INITS, Engine, FitOptions
 from .engine.search import run_search
 from .errors import FabdslError
 from .io.data import Dataset, dataset_from_arrays
@@ -112,6 +112,8 @@ def _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves,
         raise FabdslError(f"max_iter must be at least 1, got {max_iter}")
     if not tol > 0:
         raise FabdslError(f"tol must be positive, got {tol}")
+    if extra.get("init", "auto") not in INITS:
+        raise FabdslError(f"init {extra['init']!r}: expected one of {', '.join(INITS)}")
     known = {f.name for f in dataclasses.fields(FitOptions)}
     unknown = sorted(set(extra) - known)
     if unknown:
@@ -125,8 +127,10 @@ def _weights_info(model, bound, criterion) -> dict:
     if criterion != "wfic" or not bound.has_policy or not bound.has_reward:
         source = "none: all weights 1" + (f" (criterion {criterion})" if criterion != "wfic"
                                           else "")
-    elif model.reward_kind == "recorded":
+    elif bound.reward_source == "recorded":
         source = "recorded rewards"
+        if model.reward_kind == "expression":
+            source += " (the data's 'rewards' take precedence over the declared expression)"
     elif model.reward_uses_state:
         source = "reward expression, expected under the posterior, refreshed each iteration"
     else:
@@ -158,7 +162,7 @@ class FABPS:
 
     def __init__(self, model, criterion: str = "wfic", max_states: int | None = None,
                  restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-                 moves: bool = True):
+                 moves: bool = True, **options):
         self.model = model
         self.criterion = criterion
         self.max_states = max_states
@@ -167,11 +171,13 @@ class FABPS:
         self.max_iter = max_iter
         self.tol = tol
         self.moves = moves
+        self.options = options
 
-    def fit(self, data) -> FABPS:
+    def fit(self, data, progress: Callable | None = None) -> FABPS:
+        """Fit on `data` (a path, a dict of arrays or a `Dataset`); returns self."""
         result = fit(self.model, data, criterion=self.criterion, max_states=self.max_states,
                      restarts=self.restarts, seed=self.seed, max_iter=self.max_iter,
-                     tol=self.tol, moves=self.moves)
+                     tol=self.tol, moves=self.moves, progress=progress, **self.options)
         self.result_ = result
         self.n_states_ = result.n_states
         self.wfic_ = result.wfic

@@ -6,16 +6,26 @@ import argparse
 import io
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__, api
-from .errors import FabdslError
+from .errors import FabdslError, FabdslWarning
 from .io.atomic import write_atomic
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, FabdslWarning):
+        print(f"fabdsl: warning: {message}", file=sys.stderr)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line),
+              file=sys.stderr, end="")
+
+
 def main(argv: list[str] | None = None) -> int:
+    warnings.showwarning = _show_warning
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "run"):

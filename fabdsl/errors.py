@@ -13,3 +13,7 @@ class ModelError(FabdslError):
 
 class DataError(FabdslError):
     """A data file that does not match the model or the data contract."""
+
+
+class FabdslWarning(UserWarning):
+    """Something a user should know that does not stop the run (an ignored data key)."""

@@ -13,6 +13,7 @@ from . import __version__
 from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
 from .io.atomic import write_atomic
+from .io.data import Dataset, dataset_from_arrays, load_data
 from .io.params import params_to_json
 
 FORMAT_VERSION = 1
@@ -67,6 +68,10 @@ class FitResult:
         """Observed-data log-likelihood of the fitted model on `data` (default: training data)."""
         if data is None:
             return self.train_log_likelihood
+        if isinstance(data, dict):
+            data = dataset_from_arrays(self.model, data)
+        elif not isinstance(data, Dataset):
+            data = load_data(data, self.model)
         return model_log_likelihood(self.model, data, self.states, self.params)
 
     def parameters(self) -> dict:

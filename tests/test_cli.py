@@ -291,11 +291,11 @@ def test_check_prints_counts_and_mstep(capsys):
     assert rc == 0, err
     assert "paper-synthetic" in stdout
     # the Normal policy has two free parameters per state, solved in closed form
-    action = stdout[stdout.index("action:"):]
-    assert "free parameters per state: 2" in action
-    assert "closed-form" in action
+    policy = stdout[stdout.index("policy:"):]
+    assert "free parameters per state: 2" in policy
+    assert "closed-form" in policy
     # the observation N(o; s, 1) has none
-    observation = stdout[stdout.index("observation:"):stdout.index("action:")]
+    observation = stdout[stdout.index("observation:"):stdout.index("policy:")]
     assert "free parameters per state: 0" in observation
     assert "nearest-rank" in stdout
 

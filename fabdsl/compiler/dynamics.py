@@ -27,6 +27,18 @@ def _normalise_rows(counts: np.ndarray) -> np.ndarray:
     return probs
 
 
+def _checked_probs(probs, shape, what: str) -> np.ndarray:
+    """Probability vectors along the last axis, or a ValueError saying what is wrong."""
+    probs = np.asarray(probs, dtype=float)
+    if probs.shape != shape:
+        raise ValueError(f"{what} need shape {shape}, got {probs.shape}")
+    if np.any(~np.isfinite(probs)) or np.any(probs < 0):
+        raise ValueError(f"{what} must be finite and non-negative")
+    if not np.allclose(probs.sum(axis=-1), 1.0, atol=1e-6):
+        raise ValueError(f"{what} must sum to 1 along the last axis")
+    return probs
+
+
 def _xlogy_sum(counts: np.ndarray, probs: np.ndarray) -> float:
     return float(np.sum(np.where(counts > 0, counts * np.log(np.maximum(probs, TINY)), 0.0)))
 
@@ -116,13 +128,9 @@ class TabularTransition:
                 "probs": (probs if self.by_action else probs[0]).tolist()}
 
     def from_json(self, obj, K) -> dict:
-        probs = np.asarray(obj["probs"], dtype=float)
-        if not self.by_action:
-            probs = probs[None]
-        if probs.shape != (self.n_actions, K, K):
-            want = (self.n_actions, K, K)[1 - self.by_action:]
-            raise ValueError(f"transition probs need shape {want}")
-        return {"probs": probs}
+        shape = (self.n_actions, K, K) if self.by_action else (K, K)
+        probs = _checked_probs(obj["probs"], shape, "tabular transition probs")
+        return {"probs": probs if self.by_action else probs[None]}
 
 
 class NearestRankTransition:
@@ -208,10 +216,7 @@ class NearestRankTransition:
                 "probs": params["probs"].tolist()}
 
     def from_json(self, obj, K):
-        probs = np.asarray(obj["probs"], dtype=float)
-        if probs.shape != (K,):
-            raise ValueError(f"nearest-rank probs need {K} entries, got {probs.shape}")
-        return {"probs": probs}
+        return {"probs": _checked_probs(obj["probs"], (K,), "nearest-rank transition probs")}
 
 
 class InitialDistribution:
@@ -260,8 +265,8 @@ class InitialDistribution:
     def to_json(self, params):
         return {"family": self.describe(), "probs": params["probs"].tolist()}
 
-    def from_json(self, obj, K):
-        probs = np.asarray(obj["probs"], dtype=float)
-        if probs.shape != (K,):
-            raise ValueError(f"initial probs need {K} entries, got {probs.shape}")
-        return {"probs": probs / probs.sum()}
+    def from_json(self, obj, K, states):
+        """Learned: the file's probabilities; uniform or fixed: the declaration's, always."""
+        if not self.learned:
+            return self.init_params(K, states)
+        return {"probs": _checked_probs(obj["probs"], (K,), "initial probs")}

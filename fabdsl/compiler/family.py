@@ -109,6 +109,12 @@ class CompiledFamily:
         return self._fixed_value(name, binding, size, default)
 
     def _fixed_value(self, name, binding, size, constraint):
+        if size is None and isinstance(binding, (list, tuple, np.ndarray)):
+            raise ModelError(
+                f"{self.where}: parameter {name!r} of {self.family.name} takes one number or "
+                f"expression (applied to every entry of a vector space), got {binding!r}; "
+                f"per-entry fixed values are not supported, declare it fd.free() instead"
+            )
         try:
             if size is None:
                 value = sp.sympify(binding)

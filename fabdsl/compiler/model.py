@@ -12,7 +12,7 @@ import hashlib
 
 import numpy as np
 
-from ..errors import ModelError
+from ..errors import DataError, ModelError
 from ..io.data import Dataset
 from ..language.dynamics import NearestRank, Tabular
 from ..language.model import Model
@@ -32,7 +32,7 @@ class CompiledModel:
         self.n_max = model.states.max
         self.discount = float(model.discount)
         self.weights = model.weights
-        self.source_hash = hashlib.sha256((source or repr(model)).encode()).hexdigest()
+        self._source = source
         obs = model.variables.get("observation")
         act = model.variables.get("action")
         if obs is None:
@@ -53,7 +53,15 @@ class CompiledModel:
         for fam in self.families:
             fam.check_fixed(self.values)
         self._check_transition(act)
-        self.reward_kind, self._reward_fn, self.reward_uses_state = self._compile_reward(obs, act)
+        (self.reward_kind, self._reward_fn, self.reward_uses_state,
+         self.reward_uses_observation) = self._compile_reward(obs, act)
+
+    @property
+    def source_hash(self) -> str:
+        """SHA-256 of the model file, or of the compiled description for a model built in
+        Python (so two different declarations never share a hash)."""
+        text = self._source if self._source is not None else self.describe()
+        return hashlib.sha256(text.encode()).hexdigest()
 
     @property
     def families(self) -> list[CompiledFamily]:
@@ -71,9 +79,9 @@ class CompiledModel:
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
         if spec is None:
-            return "none", None, False
+            return "none", None, False, False
         if spec == "recorded":
-            return "recorded", None, False
+            return "recorded", None, False, False
         s = self.declaration.state
         symbols = [s, *(act.symbols if act else ()), *obs.symbols]
         extra = spec.free_symbols - set(symbols)
@@ -82,7 +90,8 @@ class CompiledModel:
                 f"{self.where}: the reward {spec} uses unknown symbols {sorted(map(str, extra))}; "
                 f"it may use the state value, the action and the observation"
             )
-        return "expression", lambdify(symbols, spec), s in spec.free_symbols
+        uses_obs = bool(spec.free_symbols & set(obs.symbols))
+        return "expression", lambdify(symbols, spec), s in spec.free_symbols, uses_obs
 
     def counts(self) -> dict:
         """Free-parameter counts as sympy expressions of K (per state and global)."""
@@ -133,7 +142,8 @@ class CompiledModel:
                  f"{', '.join(f'{v:g}' for v in self.values)}; discount {self.discount:g}; "
                  f"weights {self.weights.transform}/{self.weights.normalise}"]
         for fam in self.families:
-            lines.append(f"{fam.role}: {fam.family!r} on {fam.variable.space.describe()}")
+            label = "policy" if fam.role == "action" else fam.role
+            lines.append(f"{label}: {fam.family!r} on {fam.variable.space.describe()}")
             lines.append(f"  log-density: {fam.expr}")
             lines.append(f"  free parameters per state: {fam.describe_count()}")
             lines.append(f"  M-step: {fam.mstep_kind}")
@@ -222,19 +232,36 @@ class BoundModel:
         self.initial = compiled.initial_piece(data.n_sequences)
         self.discount = compiled.discount
         self.weight_options = compiled.weights
+        self.reward_source = self._reward_source()
         self._fixed_rewards = self._rewards_without_state()
 
     @property
     def has_policy(self) -> bool:
         return self.compiled.policy is not None
 
+    def _reward_source(self) -> str:
+        """Recorded rewards when the data has them (spec §2), else the declared expression."""
+        if self.data.rewards is not None:
+            return "recorded"
+        kind = self.compiled.reward_kind
+        if kind == "expression" and self.compiled.reward_uses_observation:
+            missing = np.isnan(self.data.observations).any(axis=-1) & self.mask
+            if missing.any():
+                i, t = np.argwhere(missing)[0]
+                raise DataError(
+                    f"{self.data.source}: the reward uses the observation, which is missing "
+                    f"(NaN) at sequence {i}, step {t}; record rewards under key 'rewards' or "
+                    f"declare a reward without the observation"
+                )
+        return kind
+
     @property
     def reward_depends_on_state(self) -> bool:
-        return self.compiled.reward_uses_state
+        return self.reward_source == "expression" and self.compiled.reward_uses_state
 
     @property
     def has_reward(self) -> bool:
-        return self.compiled.reward_kind != "none"
+        return self.reward_source != "none"
 
     def _reward_args(self, values):
         data = self.data
@@ -242,15 +269,14 @@ class BoundModel:
         args = [values[None, None, :]]
         if data.actions is not None:
             args += [data.actions[:, :, j, None] for j in range(data.actions.shape[2])]
-        obs = np.nan_to_num(data.observations)
+        obs = np.nan_to_num(data.observations)  # padding only: missing values were refused
         args += [obs[:, :, j, None] for j in range(obs.shape[2])]
         return args, (n, T, len(values))
 
     def _rewards_without_state(self):
-        kind = self.compiled.reward_kind
-        if kind == "recorded":
+        if self.reward_source == "recorded":
             return self.data.rewards
-        if kind == "expression" and not self.compiled.reward_uses_state:
+        if self.reward_source == "expression" and not self.compiled.reward_uses_state:
             args, shape = self._reward_args(self.values[:1])
             return broadcast(self.compiled._reward_fn(*args), shape)[..., 0] * self.mask
         return None

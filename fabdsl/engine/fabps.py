@@ -19,6 +19,7 @@ from .problem import Problem
 from .weights import reward_to_go, transform
 
 CRITERIA = ("wfic", "fic", "ml")
+INITS = ("auto", "kmeans", "random")
 
 
 @dataclass
@@ -37,7 +38,7 @@ class FitOptions:
     screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
     finalists: int = 2  # candidates run to convergence per search round
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
-    init: str = "kmeans"
+    init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
 
 
 @dataclass
@@ -64,6 +65,8 @@ class Engine:
     def __init__(self, problem: Problem, options: FitOptions, progress=None):
         if options.criterion not in CRITERIA:
             raise ValueError(f"criterion must be one of {CRITERIA}, got {options.criterion!r}")
+        if options.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {options.init!r}")
         self.p = problem
         self.opt = options
         self.progress = progress
@@ -234,11 +237,26 @@ class Engine:
                 break
         return state
 
-    def start(self, rng: np.random.Generator) -> PathState:
+    def init_method(self, restart: int) -> str:
+        """How restart number `restart` starts.
+
+        ``auto``: when a family is known (no free parameters, like ``N(o; s, 1)``), random
+        Dirichlet posteriors: the first M-step gives every state the same policy, and the
+        known family then sorts the steps by state value, which measured more reliable than
+        clustering; restarts alternate with k-means so the starts differ in kind. Without a
+        known family the values are mere labels and random starts are symmetric, so k-means.
+        """
+        if self.opt.init != "auto":
+            return self.opt.init
+        if any(e.n_free() == 0 for e in self.p.emissions):
+            return ("random", "kmeans")[restart % 2]
+        return "kmeans"
+
+    def start(self, rng: np.random.Generator, restart: int = 0) -> PathState:
         """Initial posterior q(0) and the parameters of one M-step from it."""
         K = self.opt.max_states or len(self.p.values)
         states = np.arange(K)
-        q0 = initial_posterior(self.p, states, rng, self.opt.init)
+        q0 = initial_posterior(self.p, states, rng, self.init_method(restart))
         w = self.weights(states, q0)
         params = self.mstep(states, q0, w, None, None)
         return PathState(states, params, q0)

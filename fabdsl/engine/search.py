@@ -28,7 +28,7 @@ def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
     best, finals, best_moves = None, [], []
     for r, seed in enumerate(seeds):
         rng = np.random.default_rng(seed)
-        state = engine.iterate(engine.start(rng), options.max_iter, tag=f"restart {r}")
+        state = engine.iterate(engine.start(rng, r), options.max_iter, tag=f"restart {r}")
         moves = []
         if options.moves and engine.penalised:
             state, moves = improve(engine, state)
@@ -48,8 +48,10 @@ def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
                       for k in range(state.K)]
         if opt.merge:
             for k1, k2 in closest_pairs(engine, state, opt.finalists + 1):
-                label = f"merge states {values[k1]:g}+{values[k2]:g}"
-                candidates.append((label, merge(engine, state, k1, k2)))
+                cand = merge(engine, state, k1, k2)
+                kept = next(v for v in values[[k1, k2]] if v in engine.p.values[cand.states])
+                label = f"merge states {values[k1]:g}+{values[k2]:g} into {kept:g}"
+                candidates.append((label, cand))
         screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
                     for label, c in candidates]
         screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
@@ -77,7 +79,7 @@ def delete(engine: Engine, state: PathState, k: int) -> PathState:
 def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
     """Fuse k2 into k1 (the larger one keeps its value); emission parameters refitted."""
     occ = state.q.sum(axis=(0, 1))
-    if occ[k2] > occ[k1]:
+    if occ[k2] > occ[k1]:  # the state with more data keeps its value
         k1, k2 = k2, k1
     q = state.q.copy()
     q[..., k1] += q[..., k2]

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, FabdslWarning
 
-KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states")
+KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "seed")
 
 
 @dataclass
@@ -79,6 +80,10 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     act_var = decl.variables.get("action")
     if "observations" not in arrays:
         raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
+    unknown = sorted(set(arrays) - set(KNOWN_KEYS))
+    if unknown:
+        warnings.warn(f"{source}: ignoring unknown key(s) {', '.join(map(repr, unknown))}; the "
+                      f"data contract reads {', '.join(KNOWN_KEYS)}", FabdslWarning, stacklevel=2)
     obs = _as_steps(arrays["observations"], obs_var.space, source, "observations")
     n, T = obs.shape[:2]
     if n < 1 or T < 1:

@@ -104,6 +104,8 @@ def _params_from_json(compiled, obj, source):
         emissions.append(params)
     trans, init = compiled.transition_piece(), compiled.initial_piece()
     transition = trans.from_json(obj["transition"], K)
-    initial = (init.from_json(obj["initial"], K) if "initial" in obj
-               else init.init_params(K, states))
+    if init.learned and "initial" not in obj:
+        raise FabdslError(f"{source}: the model learns its initial distribution; give "
+                          f"'initial': {{'probs': [...]}} with {K} entries")
+    initial = init.from_json(obj.get("initial"), K, states)
     return states, {"emissions": emissions, "transition": transition, "initial": initial}
