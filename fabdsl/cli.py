@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relative change of the criterion that counts as converged")
     p.add_argument("--no-moves", action="store_true",
                    help="FAB shrinkage only: no delete or merge moves")
+    p.add_argument("--merge", action="store_true",
+                   help="also try merge moves (two states into one) after delete moves")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress and no summary")
     p.set_defaults(run=run_fit)
 
@@ -126,7 +128,8 @@ def run_fit(args) -> int:
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,
                          restarts=args.restarts, seed=args.seed, max_iter=args.max_iter,
-                         tol=args.tol, moves=not args.no_moves, progress=progress)
+                         tol=args.tol, moves=not args.no_moves, merge=args.merge,
+                         progress=progress)
     finally:
         if progress is not None:
             progress.close()

@@ -33,8 +33,10 @@ class FitOptions:
     max_iter: int = 300
     tol: float = 1e-7
     shrink_threshold: float = 1e-3  # states with N_k < threshold * (number of steps) are removed
-    moves: bool = True  # delete and merge moves after each converged path
-    merge: bool = True
+    moves: bool = True  # delete moves after each converged path
+    # Merge moves as well: measured on paper_synthetic, helicopter and gaussian_hmm data
+    # (benchmarks/search_moves.py) they never changed the outcome and cost 15-50 % more time.
+    merge: bool = False
     screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
     finalists: int = 2  # candidates run to convergence per search round
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
