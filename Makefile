@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/fabdsl fit models/paper_synthetic.py examples/paper_synthetic.npz --out examples/paper_synthetic.result.json
 
 test: $(TSTAMP)
-	$(BIN)/ruff check fabdsl models examples tests
+	$(BIN)/ruff check fabdsl models examples tests benchmarks
 	$(BIN)/python -m pytest -q
 
 clean:
