@@ -56,4 +56,4 @@ def _rewards(compiled, state_values, draws):
     if "action" in draws:
         args += [draws["action"][..., j] for j in range(draws["action"].shape[-1])]
     args += [draws["observation"][..., j] for j in range(draws["observation"].shape[-1])]
-    return np.broadcast_to(compiled._reward_fn(*args), state_values.shape).astype(float)
+    return np.broadcast_to(compiled.reward_fn(*args), state_values.shape).astype(float)

@@ -53,7 +53,7 @@ class CompiledModel:
         for fam in self.families:
             fam.check_fixed(self.values)
         self._check_transition(act)
-        (self.reward_kind, self._reward_fn, self.reward_uses_state,
+        (self.reward_kind, self.reward_fn, self.reward_uses_state,
          self.reward_uses_observation) = self._compile_reward(obs, act)
 
     @property
@@ -278,7 +278,7 @@ class BoundModel:
             return self.data.rewards
         if self.reward_source == "expression" and not self.compiled.reward_uses_state:
             args, shape = self._reward_args(self.values[:1])
-            return broadcast(self.compiled._reward_fn(*args), shape)[..., 0] * self.mask
+            return broadcast(self.compiled.reward_fn(*args), shape)[..., 0] * self.mask
         return None
 
     def step_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray | None:
@@ -286,7 +286,7 @@ class BoundModel:
         if self._fixed_rewards is not None or not self.has_reward:
             return self._fixed_rewards
         args, shape = self._reward_args(values)
-        table = broadcast(self.compiled._reward_fn(*args), shape)
+        table = broadcast(self.compiled.reward_fn(*args), shape)
         return np.sum(q * table, axis=-1) * self.mask
 
 
