@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .compiler.model import CompiledModel, compile_model
-from .engine.fabps import CRITERIA, INITS, Engine, FitOptions
+from .engine.fabps import Engine, FitOptions
 from .engine.search import run_search
 from .errors import FabdslError
 from .io.data import Dataset, dataset_from_arrays
@@ -96,30 +96,22 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
 
 
 def _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, extra):
-    if criterion not in CRITERIA:
-        raise FabdslError(f"criterion {criterion!r}: expected one of {', '.join(CRITERIA)}")
-    if max_states is not None:
-        if not isinstance(max_states, (int, np.integer)) or max_states < 1:
-            raise FabdslError(f"max_states must be an integer of at least 1, got {max_states!r}")
-        if max_states > model.n_max:
-            raise FabdslError(
-                f"max_states {max_states} exceeds the {model.n_max} states the model declares "
-                f"(fd.States(max={model.n_max})); raise it there"
-            )
-    if restarts < 1:
-        raise FabdslError(f"restarts must be at least 1, got {restarts}")
-    if max_iter < 1:
-        raise FabdslError(f"max_iter must be at least 1, got {max_iter}")
-    if not tol > 0:
-        raise FabdslError(f"tol must be positive, got {tol}")
-    if extra.get("init", "auto") not in INITS:
-        raise FabdslError(f"init {extra['init']!r}: expected one of {', '.join(INITS)}")
+    """FitOptions from the keywords; every mistake is a `FabdslError` saying which."""
     known = {f.name for f in dataclasses.fields(FitOptions)}
     unknown = sorted(set(extra) - known)
     if unknown:
         raise FabdslError(f"unknown fit options {unknown}; known: {sorted(known)}")
-    return FitOptions(criterion=criterion, max_states=max_states, restarts=restarts,
-                      seed=int(seed), max_iter=max_iter, tol=tol, moves=moves, **extra)
+    if max_states is not None and isinstance(max_states, (int, np.integer)) \
+            and max_states > model.n_max:
+        raise FabdslError(
+            f"max_states {max_states} exceeds the {model.n_max} states the model declares "
+            f"(fd.States(max={model.n_max})); raise it there"
+        )
+    try:
+        return FitOptions(criterion=criterion, max_states=max_states, restarts=restarts,
+                          seed=int(seed), max_iter=max_iter, tol=tol, moves=moves, **extra)
+    except ValueError as exc:
+        raise FabdslError(str(exc)) from None
 
 
 def _weights_info(model, bound, criterion) -> dict:

@@ -102,7 +102,7 @@ class Progress:
         self.last = now
         moves = sum(1 for h in state.history if h.get("event") == "move")
         stage = state.history[-1].get("stage", "") if state.history else ""
-        line = (f"{stage:<22.22} iter {state.n_iter:>4}  K={state.K:<2} "
+        line = (f"{stage:<30} iter {state.n_iter:>4}  K={state.K:<2} "
                 f"criterion {state.wfic:>14.3f}  accepted moves {moves}")
         if self.tty:
             self.stream.write("\r" + line)

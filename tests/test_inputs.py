@@ -99,3 +99,29 @@ def test_source_hash_tells_declarations_apart():
 
     assert declare(1).source_hash != declare(2).source_hash
     assert declare(1).source_hash == declare(1).source_hash
+
+
+@pytest.mark.parametrize("options, word", [({"finalists": 0}, "finalists"),
+                                           ({"restarts": 0}, "restarts"),
+                                           ({"tol": -1.0}, "tol"),
+                                           ({"shrink_threshold": 2.0}, "shrink_threshold"),
+                                           ({"screen_iterations": 3}, "unknown fit options")])
+def test_fit_options_are_checked(model, options, word):
+    data = fd.simulate(model, TRUTH, n=2, T=3)
+    with pytest.raises(fd.FabdslError, match=word):
+        fd.fit(model, data, **options)
+
+
+def test_likelihood_of_data_with_gaps_when_the_reward_uses_the_observation():
+    m = fd.Model("obs-reward", states=2)
+    a = m.action(fd.Real())
+    o = m.observation(fd.Real())
+    m.observe(o, fd.Normal(loc=m.state, scale=1))
+    m.act(a, fd.Normal())
+    m.reward(-(o**2))
+    rng = np.random.default_rng(4)
+    full = {"observations": rng.normal(1.5, 1, (6, 8)), "actions": rng.normal(size=(6, 8))}
+    result = fd.fit(m, full, restarts=1, moves=False, max_iter=10)
+    gaps = {k: v.copy() for k, v in full.items()}
+    gaps["observations"][0, 3] = np.nan
+    assert np.isfinite(result.log_likelihood(gaps))  # no reward is needed for a likelihood

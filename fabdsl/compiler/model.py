@@ -140,7 +140,8 @@ class CompiledModel:
         d = self.declaration
         lines = [f"model {self.name!r}: at most {self.n_max} states, values "
                  f"{', '.join(f'{v:g}' for v in self.values)}; discount {self.discount:g}; "
-                 f"weights {self.weights.transform}/{self.weights.normalise}"]
+                 f"weights {self.weights.transform}/{self.weights.normalise} "
+                 f"(tau {self.weights.tau:g})"]
         for fam in self.families:
             label = "policy" if fam.role == "action" else fam.role
             lines.append(f"{label}: {fam.family!r} on {fam.variable.space.describe()}")
@@ -162,7 +163,10 @@ class CompiledModel:
         lines.append(f"initial: {d.initial_distribution.describe()}: global "
                      f"{counts['global initial']}")
         reward = d.reward_spec
-        lines.append(f"reward: {reward if reward is not None else 'none (all weights 1)'}")
+        if reward is None:
+            reward = ("none declared: the data's 'rewards' if it has them, otherwise all "
+                      "weights 1")
+        lines.append(f"reward: {reward}")
         return "\n".join(lines)
 
 
@@ -233,7 +237,7 @@ class BoundModel:
         self.discount = compiled.discount
         self.weight_options = compiled.weights
         self.reward_source = self._reward_source()
-        self._fixed_rewards = self._rewards_without_state()
+        self._fixed_rewards = None
 
     @property
     def has_policy(self) -> bool:
@@ -241,19 +245,21 @@ class BoundModel:
 
     def _reward_source(self) -> str:
         """Recorded rewards when the data has them (spec §2), else the declared expression."""
-        if self.data.rewards is not None:
-            return "recorded"
-        kind = self.compiled.reward_kind
-        if kind == "expression" and self.compiled.reward_uses_observation:
-            missing = np.isnan(self.data.observations).any(axis=-1) & self.mask
-            if missing.any():
-                i, t = np.argwhere(missing)[0]
-                raise DataError(
-                    f"{self.data.source}: the reward uses the observation, which is missing "
-                    f"(NaN) at sequence {i}, step {t}; record rewards under key 'rewards' or "
-                    f"declare a reward without the observation"
-                )
-        return kind
+        return "recorded" if self.data.rewards is not None else self.compiled.reward_kind
+
+    def _check_reward_inputs(self) -> None:
+        """A reward of the observation needs every observation; only weights need rewards,
+        so a likelihood on data with gaps is still fine."""
+        if self.reward_source != "expression" or not self.compiled.reward_uses_observation:
+            return
+        missing = np.isnan(self.data.observations).any(axis=-1) & self.mask
+        if missing.any():
+            i, t = np.argwhere(missing)[0]
+            raise DataError(
+                f"{self.data.source}: the reward uses the observation, which is missing "
+                f"(NaN) at sequence {i}, step {t}; record rewards under key 'rewards' or "
+                f"declare a reward without the observation"
+            )
 
     @property
     def reward_depends_on_state(self) -> bool:
@@ -274,6 +280,7 @@ class BoundModel:
         return args, (n, T, len(values))
 
     def _rewards_without_state(self):
+        self._check_reward_inputs()
         if self.reward_source == "recorded":
             return self.data.rewards
         if self.reward_source == "expression" and not self.compiled.reward_uses_state:
@@ -283,7 +290,11 @@ class BoundModel:
 
     def step_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         """(n, T) reward per step: recorded, or the expected reward under the posterior q."""
-        if self._fixed_rewards is not None or not self.has_reward:
+        if not self.has_reward:
+            return None
+        if self._fixed_rewards is None:
+            self._fixed_rewards = self._rewards_without_state()
+        if self._fixed_rewards is not None:
             return self._fixed_rewards
         args, shape = self._reward_args(values)
         table = broadcast(self.compiled.reward_fn(*args), shape)

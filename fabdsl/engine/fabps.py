@@ -42,6 +42,26 @@ class FitOptions:
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
 
+    def __post_init__(self):
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion {self.criterion!r}: expected one of {CRITERIA}")
+        if self.init not in INITS:
+            raise ValueError(f"init {self.init!r}: expected one of {', '.join(INITS)}")
+        for name in ("restarts", "max_iter", "screen_iter", "finalists"):
+            if not (isinstance(getattr(self, name), (int, np.integer))
+                    and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an integer of at least 1, "
+                                 f"got {getattr(self, name)!r}")
+        for name in ("tol", "search_tol"):  # 0: always run max_iter iterations
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.shrink_threshold < 1:
+            raise ValueError(f"shrink_threshold must be in [0, 1), got {self.shrink_threshold!r}")
+        if self.max_states is not None and not (
+                isinstance(self.max_states, (int, np.integer)) and self.max_states >= 1):
+            raise ValueError(f"max_states must be an integer of at least 1, "
+                             f"got {self.max_states!r}")
+
 
 @dataclass
 class PathState:
@@ -65,10 +85,6 @@ class Engine:
     """Runs FABPS on a bound problem."""
 
     def __init__(self, problem: Problem, options: FitOptions, progress=None):
-        if options.criterion not in CRITERIA:
-            raise ValueError(f"criterion must be one of {CRITERIA}, got {options.criterion!r}")
-        if options.init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {options.init!r}")
         self.p = problem
         self.opt = options
         self.progress = progress
