@@ -233,8 +233,8 @@ class Engine:
                                         self.penalised)
             if self.penalised:
                 small = self._too_small(q)
-                if small.any():
-                    state = self.restrict(state, np.flatnonzero(~small))
+                if small.any():  # the survivors' share of this posterior is the new q-bar
+                    state = self.restrict(state, np.flatnonzero(~small), q)
                     state.history.append({"event": "shrink", "n_states": state.K})
                     continue  # redo the E-step on the survivors
             params = self.mstep(state.states, q, w, stats, state.params)
