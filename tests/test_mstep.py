@@ -305,3 +305,19 @@ def test_categorical_category_absent_from_data(families):
     freq = np.stack([np.bincount(x[:, 0].astype(int), weights=weights[:, k], minlength=4)
                      for k in range(3)]) / weights.sum(axis=0)[:, None]
     np.testing.assert_allclose(got["probs"], freq, atol=1e-9)
+
+
+def test_closed_form_normal_is_accurate_far_from_zero():
+    """Centred statistics: a state at mean 1e4 with sd 1e-2 keeps its scale to 1e-9."""
+    rng = np.random.default_rng(9)
+    x = (1e4 + 1e-2 * rng.standard_normal(2000))[:, None]
+    w = rng.random((2000, 2))
+    s = sp.Symbol("s", real=True)
+    fam = CompiledFamily(fd.Normal(), Variable("action", "actions", fd.Real(),
+                                               (sp.Symbol("a", real=True),)), s, "t")
+    got = fam.fit(x, w, np.array([1.0, 2.0]), fam.initial_params(x, w, 1e-9), 1e-9)
+    for k in range(2):
+        mean = np.sum(w[:, k] * x[:, 0]) / w[:, k].sum()
+        sd = np.sqrt(np.sum(w[:, k] * (x[:, 0] - mean) ** 2) / w[:, k].sum())
+        assert got["loc"][k, 0] == pytest.approx(mean, rel=1e-12)
+        assert got["scale"][k, 0] == pytest.approx(sd, rel=1e-9)

@@ -12,7 +12,7 @@ import pickle
 import tempfile
 from pathlib import Path
 
-CACHE_VERSION = "2"  # bump whenever the derivation changes what it stores
+CACHE_VERSION = "3"  # bump whenever the derivation changes what it stores
 
 
 def cache_dir() -> Path | None:

@@ -53,6 +53,7 @@ class CompiledFamily:
         self.width = space.width if family.elementwise else 1
         self.x = sp.Symbol("x", real=True)
         self.s = state
+        self.centre = sp.Symbol("c", real=True)  # a state's weighted data mean, in M-steps
         self.free: list[FreeParam] = []
         self.fixed: dict[str, object] = {}
         args = {name: self._bind(name, constraint, space)
@@ -191,19 +192,30 @@ class CompiledFamily:
 
     # ---- M-step derivation ---------------------------------------------------------------
     def _derive_mstep(self):
+        """Closed form on centred data, else on raw data, else numerical; cached."""
         if not self.free:
             return None
         key = repr((sp.srepr(self.expr), [(p.name, p.constraint.name, p.size) for p in self.free]))
         solved = cache.load(key)
         if solved is None:
-            try:
-                solved = derive_closed_form(self.expr, self.free)
-            except NoClosedFormError as exc:
-                solved = str(exc)
+            solved = self._solve()
             cache.store(key, solved)
         if isinstance(solved, str):
             return NumericalMStep(self, reason=solved)
-        return ClosedFormMStep(self, *solved)
+        *closed, centred = solved
+        return ClosedFormMStep(self, *closed, centred=centred)
+
+    def _solve(self):
+        """(stats, S, objective, roots, centred), or the reason there is no closed form."""
+        if self.family.support == "real":  # centring is exact only for continuous data
+            try:
+                return (*derive_closed_form(self.expr, self.free, self.x, self.centre), True)
+            except NoClosedFormError:
+                pass
+        try:
+            return (*derive_closed_form(self.expr, self.free), False)
+        except NoClosedFormError as exc:
+            return str(exc)
 
     @property
     def mstep_kind(self) -> str:

@@ -149,6 +149,9 @@ class CompiledModel:
             lines.append(f"  free parameters per state: {fam.describe_count()}")
             lines.append(f"  M-step: {fam.mstep_kind}")
             if fam.mstep is not None and fam.mstep.kind == "closed-form":
+                if fam.mstep.centred:
+                    lines.append("    (on centred data: x is the value minus c, the state's "
+                                 "weighted mean)")
                 for h, S in zip(fam.mstep.stats, fam.mstep.S, strict=True):
                     lines.append(f"    statistic {S} = sum w * ({h})")
                 names = [str(sym) for sym in fam.param_symbols]

@@ -5,6 +5,11 @@ then sum_m g_m(theta) S_m with S_m = sum_n w_n h_m(x_n), and the stationary equa
 a Lagrange multiplier per simplex) are solved once, at compile time, in terms of the S_m.
 At run time every root is evaluated; per state the feasible root with the highest
 objective wins. Numerical: L-BFGS in unconstrained coordinates, gradient by sympy.
+
+For a density on real values the derivation is first tried on data centred per state,
+x = c + y with c the state's weighted mean: raw moments such as S0 S2 - S1^2 cancel
+catastrophically when |mean| >> sd, centred ones do not (c is a known constant to sympy,
+so it cancels symbolically wherever it can).
 """
 
 from __future__ import annotations
@@ -17,13 +22,20 @@ from ..language.constraints import simplex
 from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
 
-def derive_closed_form(expr: sp.Expr, free) -> tuple:
+def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
+                       centre: sp.Symbol | None = None) -> tuple:
     """Solve the weighted stationary equations; returns ``(stats, S, objective, roots)``.
 
-    Raises `NoClosedFormError` with the reason when no usable root exists.
+    With `centre`, the data symbol `x` stands for x - centre in the statistics, and the
+    roots may use `centre`. Raises `NoClosedFormError` with the reason when no usable root
+    exists.
     """
     symbols = [sym for p in free for sym in p.symbols]
-    stats, coefs = split_statistics(expr, symbols)
+    known = []
+    if centre is not None:
+        expr = expr.subs(x, x + centre)
+        known = [centre]
+    stats, coefs = split_statistics(expr, symbols + known)
     S = sp.symbols(f"S0:{len(stats)}", real=True)
     objective = sum((g * Sm for g, Sm in zip(coefs, S, strict=True)), sp.Integer(0))
     equations, unknowns = [], list(symbols)
@@ -57,19 +69,35 @@ class ClosedFormMStep:
 
     kind = "closed-form"
 
-    def __init__(self, fam, stats, S, objective, roots):
+    def __init__(self, fam, stats, S, objective, roots, centred: bool = False):
         self.fam = fam
         self.stats, self.S, self.objective, self.roots = stats, S, objective, roots
-        x, s = fam.x, fam.s
+        self.centred = centred
+        x, s, c = fam.x, fam.s, fam.centre
         self._stat_fns = [(lambdify([x, s], h), s in h.free_symbols) for h in stats]
-        self._root_fns = [lambdify([*S, s], list(root)) for root in roots]
-        self._objective_fn = lambdify([*S, s, *fam.param_symbols], objective)
+        self._root_fns = [lambdify([*S, s, c], list(root)) for root in roots]
+        self._objective_fn = lambdify([*S, s, c, *fam.param_symbols], objective)
 
-    def statistics(self, x, weights, values):
-        """S_m = sum_n weights[n, k] h_m(x_n, v_k), each (K, width)."""
+    def centres(self, x, weights) -> np.ndarray:
+        """(K, width) weighted mean of each state's data (0 where it has no weight)."""
+        if not self.centred:
+            return np.zeros((weights.shape[1], x.shape[1]))
+        total = weights.sum(axis=0)[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.where(total > 0, (weights.T @ x) / np.where(total > 0, total, 1.0), 0.0)
+        return c
+
+    def statistics(self, x, weights, values, centres=None):
+        """S_m = sum_n weights[n, k] h_m(x_n - c_k, v_k), each (K, width)."""
         N, K = weights.shape
         width = x.shape[1]
         out = []
+        if self.centred:
+            y = x[:, None, :] - centres[None]
+            for fn, _ in self._stat_fns:
+                h = broadcast(fn(y, values[None, :, None]), (N, K, width))
+                out.append(np.einsum("nkw,nk->kw", h, weights))
+            return out
         for fn, uses_state in self._stat_fns:
             if uses_state:
                 h = broadcast(fn(x[:, None, :], values[None, :, None]), (N, K, width))
@@ -91,16 +119,18 @@ class ClosedFormMStep:
         fam = self.fam
         K = weights.shape[1]
         shape = (K, fam.width)
-        S_vals = self.statistics(x, weights, values)
+        centres = self.centres(x, weights)
+        S_vals = self.statistics(x, weights, values, centres)
         sv = values[:, None]
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
         with np.errstate(all="ignore"):
             for root_fn in self._root_fns:
-                raw = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv)]
+                raw = [broadcast(v, shape).astype(float)
+                       for v in root_fn(*S_vals, sv, centres)]
                 cand = fam.symbol_arrays(fam.project(fam.params_from_symbols(raw), floor))
                 ok = np.all([np.isfinite(c) for c in cand], axis=0)
-                obj = broadcast(self._objective_fn(*S_vals, sv, *cand), shape)
+                obj = broadcast(self._objective_fn(*S_vals, sv, centres, *cand), shape)
                 take = ok & np.isfinite(obj) & (obj > best_obj)
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)
