@@ -91,14 +91,16 @@ def test_solved_mstep_is_cached_and_a_corrupt_entry_is_a_miss(tmp_path, monkeypa
 
     monkeypatch.setattr(family_module, "derive_closed_form", counting)
     fd.load_model("models/paper_synthetic.py")
+    first = len(calls)
+    assert first >= 1
     fd.load_model("models/paper_synthetic.py")
-    assert len(calls) == 1  # the second compile read the solved roots from disk
+    assert len(calls) == first  # the second compile read the solved roots from disk
     entries = list(tmp_path.glob("*.pickle"))
     assert entries
     for entry in entries:
         entry.write_bytes(b"not a pickle")
     compiled = fd.load_model("models/paper_synthetic.py")
-    assert len(calls) == 2 and compiled.policy.mstep.kind == "closed-form"
+    assert len(calls) == 2 * first and compiled.policy.mstep.kind == "closed-form"
     assert cache.load("no such key") is None
 
 

@@ -206,16 +206,26 @@ class CompiledFamily:
         return ClosedFormMStep(self, *closed, centred=centred)
 
     def _solve(self):
-        """(stats, S, objective, roots, centred), or the reason there is no closed form."""
-        if self.family.support == "real":  # centring is exact only for continuous data
-            try:
-                return (*derive_closed_form(self.expr, self.free, self.x, self.centre), True)
-            except NoClosedFormError:
-                pass
+        """(stats, S, objective, roots, centred), or the reason there is no closed form.
+
+        Centring helps where the statistics are raw moments of the data (a free location);
+        where they already involve the state value (``loc=s``) it only adds statistics in
+        c that cancel numerically, so the centred form is kept only if it needs no more
+        statistics than the raw one.
+        """
         try:
-            return (*derive_closed_form(self.expr, self.free), False)
+            raw = (*derive_closed_form(self.expr, self.free), False)
         except NoClosedFormError as exc:
-            return str(exc)
+            raw = str(exc)
+        if self.family.support != "real":  # centring is exact only for continuous data
+            return raw
+        try:
+            centred = (*derive_closed_form(self.expr, self.free, self.x, self.centre), True)
+        except NoClosedFormError:
+            return raw
+        if isinstance(raw, str) or len(centred[0]) <= len(raw[0]):
+            return centred
+        return raw
 
     @property
     def mstep_kind(self) -> str:
