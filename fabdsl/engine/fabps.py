@@ -309,9 +309,8 @@ def initial_posterior(problem, states, rng, method: str) -> np.ndarray:
     sd = X.std(axis=0)
     X = (X - X.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
     centres = _kmeans(X, K, rng)
-    d2 = ((X[:, None, :] - centres[None]) ** 2).sum(-1)
-    hard = np.zeros_like(d2)
-    hard[np.arange(len(X)), d2.argmin(axis=1)] = 1.0
+    hard = np.zeros((len(X), K))
+    hard[np.arange(len(X)), _nearest(X, centres)] = 1.0
     hard = hard[:, _match_clusters(problem, states, hard, centres)]
     q = np.zeros((n, T, K))
     q[mask] = 0.8 * hard + 0.2 * noise[mask]
@@ -346,6 +345,15 @@ def _step_features(problem):
     return out
 
 
+def _nearest(X: np.ndarray, centres: np.ndarray, chunk: int = 2**18) -> np.ndarray:
+    """Index of the nearest centre of each row, in chunks (no (N, K, d) array at once)."""
+    out = np.empty(len(X), dtype=np.int64)
+    for i in range(0, len(X), chunk):
+        block = X[i : i + chunk]
+        out[i : i + chunk] = ((block[:, None, :] - centres[None]) ** 2).sum(-1).argmin(axis=1)
+    return out
+
+
 def _kmeans(X: np.ndarray, K: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
     """k-means++ seeding and a few Lloyd steps on a subsample."""
     if len(X) > 5000:
@@ -357,7 +365,7 @@ def _kmeans(X: np.ndarray, K: int, rng: np.random.Generator, iters: int = 10) ->
         centres.append(X[rng.choice(len(X), p=prob)])
     C = np.array(centres)
     for _ in range(iters):
-        lab = ((X[:, None, :] - C[None]) ** 2).sum(-1).argmin(axis=1)
+        lab = _nearest(X, C)
         for k in range(K):
             if np.any(lab == k):
                 C[k] = X[lab == k].mean(axis=0)
