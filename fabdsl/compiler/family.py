@@ -14,6 +14,7 @@ an elementwise family over `width` data entries, (K, size) for a vector paramete
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -304,11 +305,9 @@ class CompiledFamily:
         kwargs = {}
         for name in self.family.parameters:
             if name in self.fixed:
-                value, _ = self.fixed[name]
-                entries = value if isinstance(value, list) else [value]
-                cols = [broadcast(lambdify([self.s], sp.sympify(e))(values), (n,))
-                        for e in entries]
-                kwargs[name] = np.stack(cols, axis=-1) if isinstance(value, list) else cols[0]
+                is_vector, fns = self._fixed_fns[name]
+                cols = [broadcast(fn(values), (n,)) for fn in fns]
+                kwargs[name] = np.stack(cols, axis=-1) if is_vector else cols[0]
             else:
                 kwargs[name] = np.asarray(rows[name], dtype=float)
         if self.family.elementwise:
@@ -316,6 +315,16 @@ class CompiledFamily:
             draw = self.family.sample(rng, **kwargs)
             return broadcast(draw, (n, self.width))
         return np.asarray(self.family.sample(rng, **kwargs), dtype=float).reshape(n, 1)
+
+    @functools.cached_property
+    def _fixed_fns(self) -> dict:
+        """Fixed parameters as functions of the state value: name -> (is_vector, fns)."""
+        out = {}
+        for name, (value, _) in self.fixed.items():
+            entries = value if isinstance(value, list) else [value]
+            out[name] = (isinstance(value, list),
+                         [lambdify([self.s], sp.sympify(e)) for e in entries])
+        return out
 
     def describe_count(self) -> str:
         return str(sp.simplify(self.count))
