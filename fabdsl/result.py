@@ -108,9 +108,11 @@ class FitResult:
         write_atomic(path, lambda fh: fh.write(text.encode()), what="result file")
 
     def summary(self) -> str:
+        d = self.data_info
         lines = [
             f"model {self.model.name!r}, criterion {self.criterion}, seed {self.seed}, "
-            f"{len(self.restarts)} restart(s)",
+            f"{len(self.restarts)} restart(s); {d['n_sequences']} sequences, "
+            f"{d['n_steps']} steps",
             f"selected K = {self.n_states}   {self.criterion} {self.wfic:.2f}   log-likelihood "
             f"{self.train_log_likelihood:.2f}   {self.n_iter} iterations   {self.seconds:.2f} s"
             + ("" if self.converged else "   (not converged: raise --max-iter)"),
