@@ -89,7 +89,7 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         states=best.states, params=best.params, q=best.q, wfic=best.wfic,
         converged=best.converged, n_iter=len(history), history=history, events=events,
         restarts=outcome.restarts, train_log_likelihood=log_lik, seconds=seconds,
-        weights=_weights_info(model, bound, criterion),
+        weights=_weights_info(model, Engine(bound, opts)),
         data_info={"source": data.source, "n_sequences": data.n_sequences,
                    "n_steps": data.n_steps, "max_length": data.max_length},
     )
@@ -114,21 +114,10 @@ def _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves,
         raise FabdslError(str(exc)) from None
 
 
-def _weights_info(model, bound, criterion) -> dict:
+def _weights_info(model, engine: Engine) -> dict:
     w = model.weights
-    if criterion != "wfic" or not bound.has_policy or not bound.has_reward:
-        source = "none: all weights 1" + (f" (criterion {criterion})" if criterion != "wfic"
-                                          else "")
-    elif bound.reward_source == "recorded":
-        source = "recorded rewards"
-        if model.reward_kind == "expression":
-            source += " (the data's 'rewards' take precedence over the declared expression)"
-    elif model.reward_uses_state:
-        source = "reward expression, expected under the posterior, refreshed each iteration"
-    else:
-        source = "reward expression"
-    return {"source": source, "transform": w.transform, "normalise": w.normalise,
-            "tau": w.tau, "discount": model.discount}
+    return {"source": engine.describe_weights(), "transform": w.transform,
+            "normalise": w.normalise, "tau": w.tau, "discount": model.discount}
 
 
 def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,

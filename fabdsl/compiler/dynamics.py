@@ -102,9 +102,8 @@ class TabularTransition:
         if not self.by_action:
             stats[0] += xi.sum(axis=(0, 1))
             return
-        acts = self.prev_actions[:, t0:t1]
-        for a in range(self.n_actions):
-            stats[a] += xi[acts == a].sum(axis=0)
+        onehot = self.prev_actions[:, t0:t1, None] == np.arange(self.n_actions)
+        stats += np.einsum("nla,nlij->aij", onehot, xi)
 
     def mstep(self, stats, values) -> dict:
         return {"probs": _normalise_rows(stats)}

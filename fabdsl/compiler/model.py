@@ -191,8 +191,6 @@ class BoundEmission:
         self.x = x[self.observed]
         spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
         spread = np.where(spread > 0, spread, 1.0)
-        if fam.width != x.shape[-1]:  # non-elementwise family on a scalar column
-            spread = spread[:1]
         self.floor = 1e-3 * spread
         self._fixed_cache = (None, None)
 

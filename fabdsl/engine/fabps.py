@@ -94,17 +94,36 @@ class Engine:
         self._fixed_w = None
 
     @property
+    def reward_weighted(self) -> bool:
+        """The policy terms carry reward weights (wfic, a policy and a reward); else w = 1."""
+        p = self.p
+        return self.opt.criterion == "wfic" and p.has_policy and p.has_reward
+
+    @property
     def weights_refreshed(self) -> bool:
         """Weights follow the posterior (a state-dependent reward under wfic)."""
+        return self.reward_weighted and self.p.reward_depends_on_state
+
+    def describe_weights(self) -> str:
+        """Where the weights come from, for the result file."""
         p = self.p
-        return (self.opt.criterion == "wfic" and p.has_policy and p.has_reward
-                and p.reward_depends_on_state)
+        if not self.reward_weighted:
+            crit = self.opt.criterion
+            return "none: all weights 1" + (f" (criterion {crit})" if crit != "wfic" else "")
+        if p.reward_source == "recorded":
+            if p.compiled.reward_kind == "expression":
+                return ("recorded rewards (the data's 'rewards' take precedence over the "
+                        "declared expression)")
+            return "recorded rewards"
+        if self.weights_refreshed:
+            return "reward expression, expected under the posterior, refreshed each iteration"
+        return "reward expression"
 
     # ---- weights and penalties ------------------------------------------------------------
     def weights(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Step weights (n, T): reward-based under wfic, all 1 under fic and ml."""
         p = self.p
-        if self.opt.criterion != "wfic" or not p.has_policy or not p.has_reward:
+        if not self.reward_weighted:
             return self.mask.astype(float)
         if self._fixed_w is not None:
             return self._fixed_w

@@ -137,10 +137,3 @@ real = _Real()
 positive = _Positive()
 unit_interval = _UnitInterval()
 simplex = _Simplex()
-
-CONSTRAINTS = {c.name: c for c in (real, positive, unit_interval, simplex)}
-
-
-def unconstrained_size(constraint: Constraint, size: int) -> int:
-    """Length of the unconstrained coordinate vector of a parameter with `size` entries."""
-    return size - 1 if constraint is simplex else size

@@ -45,5 +45,3 @@ class Discrete:
     def describe(self) -> str:
         return f"discrete({self.n})"
 
-
-Space = Real | Discrete
