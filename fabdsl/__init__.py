@@ -10,13 +10,15 @@ from .language.dynamics import FixedInitial, Learned, NearestRank, Tabular, Unif
 from .language.families import Categorical, Family, Free, Laplace, Normal, free
 from .language.model import Model, States, Weights
 from .language.spaces import Discrete, Real
+from .language.structured import LinearGaussian, Mixture
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Categorical", "DataError", "Discrete", "FabdslError", "Family", "FixedInitial", "Free",
-    "Laplace", "Learned", "Model", "ModelError", "NearestRank", "Normal", "Real", "States",
-    "Tabular", "Uniform", "Weights", "free", "positive", "real", "simplex", "unit_interval",
+    "Laplace", "Learned", "LinearGaussian", "Mixture", "Model", "ModelError", "NearestRank",
+    "Normal", "Real", "States", "Tabular", "Uniform", "Weights", "free", "positive", "real",
+    "simplex", "unit_interval",
 ]
 
 from .api import FABPS, fit, load_data, load_model, simulate  # noqa: E402

@@ -125,6 +125,11 @@ class FitResult:
                 for role in ("policy", "observation") if row.get(role)
             )
             lines.append(f"{k + 1:>6} {row['value']:>7g} {row['occupancy']:>10.1f}  {fams}")
+        chosen = [row.get("complexity", {}) for row in params["states"]]
+        for role in ("policy", "observation"):
+            if any(role in c for c in chosen):
+                lines.append(f"{role} complexity per state: " + "; ".join(
+                    _complexity(c.get(role, {})) for c in chosen))
         trans = params["transition"]
         lines.append(f"transition ({trans['family']}): {_fmt(trans['probs'])}")
         moves = [e for e in self.events if e.get("event") == "move"]
@@ -135,9 +140,19 @@ class FitResult:
 
 
 def _fmt(value) -> str:
+    if isinstance(value, dict):
+        return "{" + " ".join(f"{k}={_fmt(v)}" for k, v in value.items()) + "}"
     if isinstance(value, list):
         return "[" + " ".join(_fmt(v) for v in value) + "]"
     return f"{value:.4g}"
+
+
+def _complexity(chosen: dict) -> str:
+    if "components" in chosen:
+        return f"J={chosen['components']}"
+    if "features" in chosen:
+        return "features " + (", ".join(chosen["features"]) or "none")
+    return "-"
 
 
 def _finite(obj):

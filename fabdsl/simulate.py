@@ -24,7 +24,9 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     for t in range(T):
         hidden[:, t] = s
         for i, fam in enumerate(fams):
-            draws[fam.role][:, t] = fam.sample(rng, values[s], _rows(params["emissions"][i], s))
+            context = {"observation": draws["observation"][:, t]}
+            draws[fam.role][:, t] = fam.sample(rng, values[s], _rows(params["emissions"][i], s),
+                                               context)
         if t + 1 < T:
             act = draws["action"][:, t] if "action" in draws else np.zeros((n, 1))
             s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))

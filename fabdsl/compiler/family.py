@@ -15,10 +15,14 @@ an elementwise family over `width` data entries, (K, size) for a vector paramete
 from __future__ import annotations
 
 import functools
+import inspect
+import keyword
+import re
 from dataclasses import dataclass
 
 import numpy as np
 import sympy as sp
+from sympy.core.function import AppliedUndef
 
 from ..errors import ModelError
 from ..language.constraints import Constraint, simplex
@@ -29,6 +33,7 @@ from .mstep import ClosedFormMStep, NumericalMStep, derive_closed_form
 from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)
+RESERVED_NAMES = {"x", "s", "c"}  # symbol names of the data value, state value and centre
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,7 @@ class CompiledFamily:
         self.role = variable.role
         self.where = where
         space = variable.space
+        self._check_declaration()
         self._check_support(space)
         self.width = space.width if family.elementwise else 1
         self.x = sp.Symbol("x", real=True)
@@ -61,6 +67,7 @@ class CompiledFamily:
                 for name, constraint in family.parameters.items()}
         self.expr = self._log_density(args)
         self.param_symbols = [sym for p in self.free for sym in p.symbols]
+        self._check_numeric(space)
         self._logpdf = lambdify([self.x, self.s, *self.param_symbols], self.expr)
         self.count = sum(
             (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free),
@@ -69,6 +76,117 @@ class CompiledFamily:
         self.mstep = self._derive_mstep()
 
     # ---- declaration checks ---------------------------------------------------------------
+    def _check_declaration(self):
+        """The class itself: `parameters` names fd constraints under usable names, `support`
+        is known, and `log_density` accepts exactly the declared parameters."""
+        family, where = self.family, self.where
+        for name, constraint in family.parameters.items():
+            if not isinstance(name, str) or not name.isidentifier() or keyword.iskeyword(name):
+                raise ModelError(
+                    f"{where}: {family.name}.parameters has the name {name!r}, which is not a "
+                    f"Python identifier; it is passed to log_density as a keyword argument"
+                )
+            if name in RESERVED_NAMES or re.fullmatch(r"S\d+", name):
+                raise ModelError(
+                    f"{where}: parameter {name!r} of {family.name} uses a name the compiler "
+                    f"reserves for its own symbols (x the data value, s the state value, c a "
+                    f"state's data mean, S0, S1, ... the statistics); rename it"
+                )
+            if not isinstance(constraint, Constraint):
+                known = {"real", "positive", "unit_interval", "simplex"}
+                hint = (f"; did you mean fd.{constraint}?"
+                        if isinstance(constraint, str) and constraint in known else "")
+                raise ModelError(
+                    f"{where}: parameter {name!r} of {family.name} is declared with "
+                    f"{constraint!r} ({type(constraint).__name__}), which is not an fd "
+                    f"constraint; use fd.real, fd.positive, fd.unit_interval or "
+                    f"fd.simplex{hint}"
+                )
+        if family.support not in ("real", "discrete", None):
+            raise ModelError(
+                f"{where}: {family.name}.support is {family.support!r}; expected 'real', "
+                f"'discrete' or None"
+            )
+        self._check_signature()
+
+    def _check_signature(self):
+        family, where = self.family, self.where
+        try:
+            sig = inspect.signature(family.log_density)
+        except (TypeError, ValueError):
+            return  # not introspectable: calling it reports any mismatch
+        kinds = inspect.Parameter
+        args = list(sig.parameters.values())
+        shown = f"{family.name}.log_density{sig}"
+        declared = list(family.parameters)
+        if not args or args[0].kind not in (kinds.POSITIONAL_ONLY, kinds.POSITIONAL_OR_KEYWORD):
+            if not any(a.kind == kinds.VAR_POSITIONAL for a in args):
+                raise ModelError(
+                    f"{where}: {shown} takes no data value; it must be "
+                    f"log_density(self, x, {', '.join(declared)})"
+                )
+            return
+        if args[0].name in family.parameters:
+            raise ModelError(
+                f"{where}: {shown} must take the data value first, then the parameters: "
+                f"log_density(self, x, {', '.join(declared)})"
+            )
+        rest = args[1:]
+        if not any(a.kind == kinds.VAR_KEYWORD for a in rest):
+            accepted = {a.name for a in rest
+                        if a.kind in (kinds.POSITIONAL_OR_KEYWORD, kinds.KEYWORD_ONLY)}
+            missing = [n for n in declared if n not in accepted]
+            if missing:
+                raise ModelError(
+                    f"{where}: {family.name}.parameters declares "
+                    f"{', '.join(map(repr, missing))}, but {shown} does not accept "
+                    f"{'it' if len(missing) == 1 else 'them'}; every declared parameter is "
+                    f"passed to log_density by name"
+                )
+        needed = [a.name for a in rest if a.default is inspect.Parameter.empty
+                  and a.kind in (kinds.POSITIONAL_OR_KEYWORD, kinds.KEYWORD_ONLY)
+                  and a.name not in family.parameters]
+        if needed:
+            raise ModelError(
+                f"{where}: {shown} requires {', '.join(map(repr, needed))}, which "
+                f"{family.name}.parameters does not declare (it declares "
+                f"{', '.join(declared) or 'nothing'})"
+            )
+
+    def _check_numeric(self, space):
+        """sympy must differentiate the log-density, and numpy evaluate it and its gradient
+        (an undefined sp.Function, an unevaluated Integral cannot be)."""
+        family, expr = self.family, self.expr
+        undefined = sorted({str(f.func) for f in expr.atoms(AppliedUndef)})
+        if undefined:
+            raise ModelError(
+                f"{self.where}: the log-density of {family.name}, {expr}, uses the undefined "
+                f"function {', '.join(undefined)}; sympy can neither differentiate nor "
+                f"evaluate a function made with sp.Function(...): write it with sympy's own "
+                f"functions (sp.log, sp.exp, sp.loggamma, sp.besseli, ...)"
+            )
+        probe_x = np.arange(2.0) if space.discrete else np.array([0.25, 0.75])
+        args = [probe_x[:, None, None], np.array([1.0, 2.0])[None, :, None]]
+        for p in self.free:
+            start = {"positive": 1.0, "unit_interval": 0.5}.get(p.constraint.name, 0.5)
+            start = 1.0 / p.size if p.size is not None else start
+            args += [np.full((1, 2, 1), start)] * len(p.symbols)
+        pieces = [(f"the log-density of {family.name}, {expr},", expr)]
+        pieces += [(f"the derivative in {sym} of the log-density of {family.name}, {expr}, "
+                    f"which is {d},", d)
+                   for sym, d in ((sym, sp.diff(expr, sym)) for sym in self.param_symbols)]
+        for what, piece in pieces:
+            try:
+                fn = lambdify([self.x, self.s, *self.param_symbols], piece)
+                with np.errstate(all="ignore"):
+                    broadcast(fn(*args), (2, 2, 1))
+            except Exception as exc:  # a user family's expression: report, never crash
+                reason = (str(exc).splitlines() or [""])[0]
+                raise ModelError(
+                    f"{self.where}: {what} cannot be evaluated with numpy: "
+                    f"{type(exc).__name__}: {reason}"
+                ) from None
+
     def _check_support(self, space):
         family = self.family
         if family.support == "discrete" and not space.discrete:
@@ -145,34 +263,61 @@ class CompiledFamily:
         return value
 
     def _log_density(self, args):
+        names = [str(sym) for p in self.free for sym in p.symbols]
+        clash = sorted({n for n in names if names.count(n) > 1})
+        if clash:
+            raise ModelError(
+                f"{self.where}: the parameters of {self.family.name} give two symbols the "
+                f"name {', '.join(clash)} (vector entries are named <name>_0, <name>_1, ...); "
+                f"rename one"
+            )
         try:
-            expr = sp.sympify(self.family.log_density(self.x, **args))
+            raw = self.family.log_density(self.x, **args)
         except Exception as exc:  # a user family's code: report, never crash
             raise ModelError(
                 f"{self.where}: the log-density of {self.family.name} could not be built: "
                 f"{type(exc).__name__}: {exc}"
             ) from None
+        # a string would be parsed by sympify into symbols; only numbers are converted
+        is_number = isinstance(raw, (int, float, np.number)) and not isinstance(raw, bool)
+        expr = sp.sympify(raw) if is_number else raw
         if not isinstance(expr, sp.Expr):
             raise ModelError(
                 f"{self.where}: the log-density of {self.family.name} must be a sympy "
-                f"expression, got {type(expr).__name__}"
+                f"expression, got {type(raw).__name__} {raw!r:.80}"
+            )
+        if expr.has(sp.zoo, sp.nan, sp.oo, -sp.oo):
+            raise ModelError(
+                f"{self.where}: the log-density of {self.family.name} is not finite: {expr}"
+            )
+        if expr.has(sp.I):
+            raise ModelError(
+                f"{self.where}: the log-density of {self.family.name}, {expr}, is complex "
+                f"(it contains I); a log-density is real"
             )
         allowed = {self.x, self.s} | {sym for p in self.free for sym in p.symbols}
         extra = expr.free_symbols - allowed
         if extra:
+            names = sorted(map(str, extra))
+            clash = sorted(set(names) & {str(sym) for sym in allowed})
+            hint = (f" ({', '.join(clash)} here is a new sp.Symbol, not the argument passed "
+                    f"to log_density; use the arguments)" if clash else "")
             raise ModelError(
                 f"{self.where}: the log-density of {self.family.name}, {expr}, uses unknown "
-                f"symbols {sorted(map(str, extra))}; it may use only the data value, the "
-                f"state value and the family's parameters"
+                f"symbols {names}; it may use only the data value, the state value and the "
+                f"family's parameters{hint}"
             )
         if self.x not in expr.free_symbols:
             raise ModelError(
                 f"{self.where}: the log-density of {self.family.name}, {expr}, does not depend "
                 f"on the data value"
             )
-        if expr.has(sp.zoo, sp.nan, sp.oo, -sp.oo):
+        unused = [p.name for p in self.free if not set(p.symbols) & expr.free_symbols]
+        if unused:
             raise ModelError(
-                f"{self.where}: the log-density of {self.family.name} is not finite: {expr}"
+                f"{self.where}: the log-density of {self.family.name}, {expr}, does not depend "
+                f"on its free parameter {', '.join(map(repr, unused))}, which could not be "
+                f"estimated; use it in log_density, or fix it to a value"
             )
         return expr
 
@@ -297,8 +442,12 @@ class CompiledFamily:
                 out[p.name] = p.constraint.project(arr, np.broadcast_to(floor, arr.shape))
         return out
 
-    def sample(self, rng: np.random.Generator, values: np.ndarray, rows: dict) -> np.ndarray:
-        """One draw per row: state values (n,) and that row's free parameters -> (n, width)."""
+    def sample(self, rng: np.random.Generator, values: np.ndarray, rows: dict,
+               context=None) -> np.ndarray:
+        """One draw per row: state values (n,) and that row's free parameters -> (n, width).
+
+        `context` (the step's other draws) is unused: a plain family depends on the state
+        alone."""
         if not self.family.has_sampler():
             raise ModelError(f"{self.where}: {self.family.name} has no sampler; define sample()")
         n = len(values)
@@ -328,3 +477,67 @@ class CompiledFamily:
 
     def describe_count(self) -> str:
         return str(sp.simplify(self.count))
+
+    def describe_lines(self) -> list[str]:
+        """What `fabdsl check` prints for this family, below its heading."""
+        lines = [f"  log-density: {self.expr}",
+                 f"  free parameters per state: {self.describe_count()}",
+                 f"  M-step: {self.mstep_kind}"]
+        if self.mstep is not None and self.mstep.kind == "closed-form":
+            if self.mstep.centred:
+                lines.append("    (on centred data: x is the value minus c, the state's "
+                             "weighted mean)")
+            for h, S in zip(self.mstep.stats, self.mstep.S, strict=True):
+                lines.append(f"    statistic {S} = sum w * ({h})")
+            names = [str(sym) for sym in self.param_symbols]
+            for r, root in enumerate(self.mstep.roots):
+                sol = "; ".join(f"{n} = {v}" for n, v in zip(names, root, strict=True))
+                lines.append(f"    root {r + 1}: {sol}")
+        elif self.mstep is not None:
+            lines.append(f"    ({self.mstep.reason}; L-BFGS with the sympy gradient)")
+        return lines
+
+    def bind(self, x: np.ndarray, mask: np.ndarray, weighted: bool, data=None):
+        """This family's emission on data column `x` (n, T, width)."""
+        from .emissions import FamilyEmission
+
+        return FamilyEmission(self, x, mask, weighted)
+
+    # ---- parameters as JSON ------------------------------------------------------------
+    def state_to_json(self, params: dict, k: int) -> dict:
+        """State k's free parameters: a float, or a list for vector data or parameters."""
+        out = {}
+        for p in self.free:
+            row = np.asarray(params[p.name])[k]
+            scalar = p.size is None and self.variable.space.dim is None
+            out[p.name] = float(np.ravel(row)[0]) if scalar else [float(v) for v in np.ravel(row)]
+        return out
+
+    def state_from_json(self, entries: list[dict], role: str, values, source: str) -> dict:
+        """Parameter arrays (K, ...) from one JSON object per state; errors name `source`."""
+        from ..errors import FabdslError
+
+        K = len(entries)
+        params = {}
+        for p in self.free:
+            cols = []
+            for r, entry in enumerate(entries):
+                if p.name not in entry:
+                    raise FabdslError(
+                        f"{source}: state {r} (value {values[r]:g}) has no {role} parameter "
+                        f"{p.name!r}"
+                    )
+                cols.append(np.atleast_1d(np.asarray(entry[p.name], dtype=float)))
+            arr = np.array(cols)
+            want = self.width if p.size is None else p.size
+            if arr.shape != (K, want):
+                raise FabdslError(
+                    f"{source}: {role} parameter {p.name!r} needs {want} entries per state"
+                )
+            if not np.all(p.constraint.feasible(arr)):
+                raise FabdslError(
+                    f"{source}: {role} parameter {p.name!r} violates its constraint "
+                    f"{p.constraint.name}"
+                )
+            params[p.name] = arr
+        return params

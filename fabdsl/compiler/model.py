@@ -16,8 +16,11 @@ from ..errors import DataError, ModelError
 from ..io.data import Dataset
 from ..language.dynamics import NearestRank, Tabular
 from ..language.model import Model
+from ..language.structured import LinearGaussian, Mixture
 from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
 from .family import K_SYMBOL, CompiledFamily
+from .linear import CompiledLinearGaussian
+from .mixture import CompiledMixture
 from .symbolic import broadcast, lambdify
 
 
@@ -47,8 +50,8 @@ class CompiledModel:
                 f"{where}: model {model.name!r} declares an action space but no policy "
                 f"(model.act(a, fd.Normal(...)))"
             )
-        self.observation = CompiledFamily(obs.family, obs, model.state, f"{where}: observation")
-        self.policy = (CompiledFamily(act.family, act, model.state, f"{where}: policy")
+        self.observation = compile_piece(obs.family, obs, model, f"{where}: observation")
+        self.policy = (compile_piece(act.family, act, model, f"{where}: policy")
                        if act is not None else None)
         for fam in self.families:
             fam.check_fixed(self.values)
@@ -145,21 +148,7 @@ class CompiledModel:
         for fam in self.families:
             label = "policy" if fam.role == "action" else fam.role
             lines.append(f"{label}: {fam.family!r} on {fam.variable.space.describe()}")
-            lines.append(f"  log-density: {fam.expr}")
-            lines.append(f"  free parameters per state: {fam.describe_count()}")
-            lines.append(f"  M-step: {fam.mstep_kind}")
-            if fam.mstep is not None and fam.mstep.kind == "closed-form":
-                if fam.mstep.centred:
-                    lines.append("    (on centred data: x is the value minus c, the state's "
-                                 "weighted mean)")
-                for h, S in zip(fam.mstep.stats, fam.mstep.S, strict=True):
-                    lines.append(f"    statistic {S} = sum w * ({h})")
-                names = [str(sym) for sym in fam.param_symbols]
-                for r, root in enumerate(fam.mstep.roots):
-                    sol = "; ".join(f"{n} = {v}" for n, v in zip(names, root, strict=True))
-                    lines.append(f"    root {r + 1}: {sol}")
-            elif fam.mstep is not None:
-                lines.append(f"    ({fam.mstep.reason}; L-BFGS with the sympy gradient)")
+            lines.extend(fam.describe_lines())
         counts = self.counts()
         lines.append(f"transition: {d.transition_spec.describe()}: per from-state "
                      f"{counts['transition']}, global {counts['global transition']}")
@@ -180,46 +169,6 @@ def _previous(actions: np.ndarray) -> np.ndarray:
     return prev
 
 
-class BoundEmission:
-    """One family's term of the per-step emission, on its data column."""
-
-    def __init__(self, fam: CompiledFamily, x: np.ndarray, mask: np.ndarray, weighted: bool):
-        self.fam = fam
-        self.role = fam.role
-        self.weighted = weighted
-        self.observed = mask & ~np.isnan(x).any(axis=-1)
-        self.x = x[self.observed]
-        spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
-        spread = np.where(spread > 0, spread, 1.0)
-        self.floor = 1e-3 * spread
-        self._fixed_cache = (None, None)
-
-    def n_free(self) -> int:
-        return int(self.fam.count)
-
-    def log_density(self, params, values) -> np.ndarray:
-        """(n, T, K), zero where the step is padding or the value is missing."""
-        key = tuple(values.tolist())
-        if not self.fam.free and self._fixed_cache[0] == key:
-            return self._fixed_cache[1]  # a known density changes only with the state set
-        n, T = self.observed.shape
-        out = np.zeros((n, T, len(values)))
-        out[self.observed] = self.fam.log_density(self.x, values, params)
-        if not self.fam.free:
-            self._fixed_cache = (key, out)
-        return out
-
-    def mstep(self, weights, values, previous) -> dict:
-        w = weights[self.observed]
-        if previous is None:
-            previous = self.fam.initial_params(self.x, w, self.floor)
-        return self.fam.fit(self.x, w, values, previous, self.floor)
-
-    @staticmethod
-    def restrict(params, keep) -> dict:
-        return {k: v[keep] for k, v in params.items()}
-
-
 class BoundModel:
     """A compiled model on one data set: the pieces the engine iterates on."""
 
@@ -229,9 +178,9 @@ class BoundModel:
         self.values = compiled.values
         self.lengths = data.lengths
         self.mask = data.mask
-        emissions = [BoundEmission(compiled.observation, data.observations, self.mask, False)]
+        emissions = [compiled.observation.bind(data.observations, self.mask, False, data)]
         if compiled.policy is not None:
-            emissions.append(BoundEmission(compiled.policy, data.actions, self.mask, True))
+            emissions.append(compiled.policy.bind(data.actions, self.mask, True, data))
         self.emissions = emissions
         self.transition = compiled.transition_piece(data)
         self.initial = compiled.initial_piece(data.n_sequences)
@@ -300,6 +249,15 @@ class BoundModel:
         args, shape = self._reward_args(values)
         table = broadcast(self.compiled.reward_fn(*args), shape)
         return np.sum(q * table, axis=-1) * self.mask
+
+
+def compile_piece(family, variable, model: Model, where: str):
+    """The compiled form of a declared family: plain, mixture or linear-Gaussian."""
+    if isinstance(family, Mixture):
+        return CompiledMixture(family, variable, model.state, where)
+    if isinstance(family, LinearGaussian):
+        return CompiledLinearGaussian(family, variable, model, where)
+    return CompiledFamily(family, variable, model.state, where)
 
 
 def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:

@@ -92,6 +92,7 @@ class Engine:
         self.mask = problem.mask
         self.n_steps = int(self.mask.sum())
         self._fixed_w = None
+        self.nested = any(e.nested for e in problem.emissions)
 
     @property
     def reward_weighted(self) -> bool:
@@ -135,13 +136,18 @@ class Engine:
             self._fixed_w = w
         return w
 
-    def penalty_terms(self, K: int, w: np.ndarray) -> list[PenaltyTerm]:
+    def penalty_terms(self, K: int, w: np.ndarray, params: dict | None = None
+                      ) -> list[PenaltyTerm]:
+        """The per-state penalties; their D come from `params` where the complexity is
+        chosen per state (None: each family's fixed count)."""
         if not self.penalised:
             return []
         terms = []
-        for e in self.p.emissions:
+        for i, e in enumerate(self.p.emissions):
             coef = e.observed * (w if e.weighted else 1.0)
-            terms.append(PenaltyTerm(e.role, np.full(K, float(e.n_free())), coef))
+            D = (np.full(K, float(e.n_free())) if params is None
+                 else e.state_dims(params["emissions"][i], K))
+            terms.append(PenaltyTerm(e.role, D, coef))
         D_trans = self.p.transition.n_free_per_state(K)
         if D_trans:
             departs = (np.arange(self.mask.shape[1])[None, :] < (self.p.lengths - 1)[:, None])
@@ -157,9 +163,26 @@ class Engine:
 
     # ---- pieces of one iteration ------------------------------------------------------------
     def emission_logs(self, states, params) -> list[np.ndarray]:
+        """Each emission's exact log-density (n, T, K) at `params`."""
         values = self.p.values[states]
         return [e.log_density(pe, values) for e, pe in zip(self.p.emissions, params["emissions"],
                                                              strict=True)]
+
+    def estep_logs(self, states, params) -> list[np.ndarray]:
+        """Each emission's E-step term: inner FAB factors folded in (nested families)."""
+        values = self.p.values[states]
+        return [e.estep_log_density(pe, values, self.penalised) if e.nested
+                else e.log_density(pe, values)
+                for e, pe in zip(self.p.emissions, params["emissions"], strict=True)]
+
+    def bound_logs(self, states, params, previous) -> list[np.ndarray]:
+        """Each emission's criterion term at `params`, with the inner posterior of the
+        E-step that `previous` ran (nested families); the log-density otherwise."""
+        values = self.p.values[states]
+        return [e.bound_log_density(pe, pp, values, self.penalised) if e.nested
+                else e.log_density(pe, values)
+                for e, pe, pp in zip(self.p.emissions, params["emissions"],
+                                     previous["emissions"], strict=True)]
 
     def combine(self, logs, w) -> np.ndarray:
         """log p*(o, a | k) per step: the policy term carries the weight as exponent."""
@@ -173,7 +196,7 @@ class Engine:
         values = self.p.values[states]
         K = len(states)
         log_star = self.combine(logs, w)
-        terms = self.penalty_terms(K, w) if penalise else []
+        terms = self.penalty_terms(K, w, params) if penalise else []
         log_delta = fab_log_factor(terms, q_prev) if terms else 0.0
         log_e = log_star + log_delta
         trans, tp = self.p.transition, params["transition"]
@@ -191,10 +214,11 @@ class Engine:
     def mstep(self, states, q, w, trans_stats, previous) -> dict:
         values = self.p.values[states]
         emissions = []
+        shrink = self.opt.shrink_threshold if self.penalised else 0.0  # inner components
         for i, e in enumerate(self.p.emissions):
             weights = q * w[..., None] if e.weighted else q
             prev = previous["emissions"][i] if previous is not None else None
-            emissions.append(e.mstep(weights, values, prev))
+            emissions.append(e.mstep(weights, values, prev, self.penalised, shrink))
         if trans_stats is None:
             transition = previous["transition"] if previous is not None else \
                 self.p.transition.init_params(len(states), values)
@@ -212,9 +236,12 @@ class Engine:
                      + self.p.transition.expected_loglik(trans_stats, params["transition"]))
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
+        """wFIC at (q, params); `logs` are the emissions' criterion terms (`bound_logs`)."""
         K = len(states)
+        inner = sum(e.inner_penalty(pe) for e, pe in zip(self.p.emissions, params["emissions"],
+                                                         strict=True)) if self.penalised else 0
         return (self.expected_log_star(q, logs, w, trans_stats, params) + entropy
-                - penalty(self.penalty_terms(K, w), q) - self.global_penalty(K))
+                - penalty(self.penalty_terms(K, w, params), q) - self.global_penalty(K) - inner)
 
     # ---- shrinkage and restriction ----------------------------------------------------------
     def restrict(self, state: PathState, keep: np.ndarray, q: np.ndarray | None = None):
@@ -247,7 +274,7 @@ class Engine:
         tol = self.opt.tol if tol is None else tol
         for _ in range(max_iter):
             w = self.weights(state.states, state.q)
-            logs = state.logs or self.emission_logs(state.states, state.params)
+            logs = state.logs or self.estep_logs(state.states, state.params)
             q, stats, H, _ = self.estep(state.states, state.params, logs, w, state.q,
                                         self.penalised)
             if self.penalised:
@@ -257,8 +284,12 @@ class Engine:
                     state.history.append({"event": "shrink", "n_states": state.K})
                     continue  # redo the E-step on the survivors
             params = self.mstep(state.states, q, w, stats, state.params)
-            logs = self.emission_logs(state.states, params)
-            value = self.criterion(state.states, q, w, H, stats, params, logs)
+            logs = self.estep_logs(state.states, params)  # also the next E-step's
+            if self.nested:
+                bound = self.bound_logs(state.states, params, state.params)
+            else:
+                bound = logs
+            value = self.criterion(state.states, q, w, H, stats, params, bound)
             previous = state.wfic
             state = PathState(state.states, params, q, logs, value, False, state.n_iter + 1,
                               state.history)

@@ -12,24 +12,67 @@ from typing import Protocol
 import numpy as np
 
 
-class Emission(Protocol):
-    """One factor of the per-step emission: an observation family or a policy."""
+class Emission:
+    """One factor of the per-step emission: an observation family or a policy.
+
+    A plain family overrides `n_free`, `log_density`, `mstep` and `restrict`. A family with
+    a latent variable of its own inside each state (a mixture policy's component, spec §4b)
+    also sets ``nested = True`` and overrides the hooks below their defaults: the engine
+    then tilts, bounds and penalises that inner latent through them without knowing what
+    it is.
+    """
 
     role: str
     weighted: bool  # the reward weight is an exponent on this factor (the policy)
     observed: np.ndarray  # (n, T) bool: steps this factor explains
+    nested: bool = False  # has an inner latent variable: the hooks below differ
 
     def n_free(self) -> int:
-        """Free parameters per state (D of its wFIC penalty)."""
+        """Free parameters per state (D of its wFIC penalty) for a fixed-size family."""
+        raise NotImplementedError
+
+    def state_dims(self, params: dict, K: int) -> np.ndarray:
+        """(K,) parameters penalised with the state's occupancy: N_k, or W_k for a policy.
+
+        Differs from state to state where the complexity is chosen per state (a feature
+        subset, or a mixture's J_k - 1 weights, whose components are penalised inside).
+        """
+        return np.full(K, float(self.n_free()))
 
     def log_density(self, params: dict, values: np.ndarray) -> np.ndarray:
         """(n, T, K) log-density at each step and state, 0 where not `observed`."""
+        raise NotImplementedError
 
-    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None) -> dict:
-        """Weighted MLE per state from (n, T, K) weights (q, or w q for a policy)."""
+    def estep_log_density(self, params: dict, values: np.ndarray, penalise: bool) -> np.ndarray:
+        """The E-step's term: the log-density with any inner FAB factors folded in."""
+        return self.log_density(params, values)
+
+    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None,
+              penalise: bool = True, shrink: float = 0.0) -> dict:
+        """Weighted MLE per state from (n, T, K) weights (q, or w q for a policy).
+
+        A nested family takes its inner posterior from `previous` (the parameters of the
+        E-step just run) and removes inner components whose weighted occupancy is below
+        `shrink` times the total weight.
+        """
+        raise NotImplementedError
+
+    def bound_log_density(self, params: dict, previous: dict, values: np.ndarray,
+                          penalise: bool) -> np.ndarray:
+        """The criterion's term at `params` with the inner posterior of `previous`."""
+        return self.log_density(params, values)
+
+    def inner_penalty(self, params: dict) -> float:
+        """Penalties of inner parameters, at the inner occupancies stored in `params`."""
+        return 0.0
+
+    def moves(self, params: dict, values: np.ndarray, weights: np.ndarray) -> list:
+        """Inner search moves: (label, parameters) candidates, such as component merges."""
+        return []
 
     def restrict(self, params: dict, keep: np.ndarray) -> dict:
         """Parameters of the states `keep` (positions)."""
+        return {k: v[keep] for k, v in params.items()}
 
 
 class Transition(Protocol):

@@ -39,36 +39,77 @@ def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
 
 
 def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
-    """Greedy moves until no candidate raises the criterion."""
-    opt = engine.opt
+    """Greedy moves until no candidate raises the criterion.
+
+    State moves are tried first; moves inside states (mixture components) only when no
+    state move helps, so that the many inner candidates are not screened at every round.
+    """
     accepted = []
-    while state.K > 1:
-        values = engine.p.values[state.states]
-        candidates = [(f"delete state {values[k]:g}", delete(engine, state, k))
-                      for k in range(state.K)]
-        if opt.merge:
-            for k1, k2 in closest_pairs(engine, state, opt.finalists + 1):
-                cand = merge(engine, state, k1, k2)
-                kept = next(v for v in values[[k1, k2]] if v in engine.p.values[cand.states])
-                label = f"merge states {values[k1]:g}+{values[k2]:g} into {kept:g}"
-                candidates.append((label, cand))
-        screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
-                    for label, c in candidates]
-        screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
-        tol = max(opt.tol, opt.search_tol)
-        finals = [(label, engine.iterate(c, opt.max_iter, tag=label, tol=tol))
-                  for label, c in screened[: opt.finalists]]
-        label, best = max(finals, key=lambda lc: lc[1].wfic)
-        if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
+    while True:
+        moved = _best_move(engine, state, state_moves(engine, state))
+        if moved is None:
+            moved = _best_move(engine, state, inner_moves(engine, state))
+        if moved is None:
             break
+        label, best = moved
         move = {"event": "move", "move": label, "wfic_before": state.wfic,
                 "wfic_after": best.wfic, "n_states": best.K}
         best.history.append(move)
         accepted.append(move)
         state = best
     if accepted:  # finalists stopped at the search tolerance: finish at the fit's
-        state = engine.iterate(state, opt.max_iter, tag="polish")
+        state = engine.iterate(state, engine.opt.max_iter, tag="polish")
     return state, accepted
+
+
+def _best_move(engine: Engine, state: PathState, candidates):
+    """Screen the candidates, run the best to convergence; the best if it beats `state`."""
+    if not candidates:
+        return None
+    opt = engine.opt
+    screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
+                for label, c in candidates]
+    screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
+    tol = max(opt.tol, opt.search_tol)
+    finals = [(label, engine.iterate(c, opt.max_iter, tag=label, tol=tol))
+              for label, c in screened[: opt.finalists]]
+    label, best = max(finals, key=lambda lc: lc[1].wfic)
+    if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
+        return None
+    return label, best
+
+
+def state_moves(engine: Engine, state: PathState) -> list[tuple[str, PathState]]:
+    """Deleting each state, and (with the `merge` option) fusing the closest pairs."""
+    if state.K < 2:
+        return []
+    values = engine.p.values[state.states]
+    candidates = [(f"delete state {values[k]:g}", delete(engine, state, k))
+                  for k in range(state.K)]
+    if engine.opt.merge:
+        for k1, k2 in closest_pairs(engine, state, engine.opt.finalists + 1):
+            cand = merge(engine, state, k1, k2)
+            kept = next(v for v in values[[k1, k2]] if v in engine.p.values[cand.states])
+            label = f"merge states {values[k1]:g}+{values[k2]:g} into {kept:g}"
+            candidates.append((label, cand))
+    return candidates
+
+
+def inner_moves(engine: Engine, state: PathState) -> list[tuple[str, PathState]]:
+    """Candidates the emissions propose inside states (a mixture's component merges and
+    deletions), each a copy of `state` with that emission's parameters replaced."""
+    values = engine.p.values[state.states]
+    w = engine.weights(state.states, state.q)
+    out = []
+    for i, e in enumerate(engine.p.emissions):
+        weights = state.q * w[..., None] if e.weighted else state.q
+        for label, new in e.moves(state.params["emissions"][i], values, weights):
+            params = dict(state.params)
+            params["emissions"] = list(state.params["emissions"])
+            params["emissions"][i] = new
+            out.append((label, PathState(state.states, params, state.q, None, -np.inf, False,
+                                         state.n_iter, list(state.history))))
+    return out
 
 
 def delete(engine: Engine, state: PathState, k: int) -> PathState:
@@ -105,4 +146,4 @@ def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, i
     return [(k1, k2) for _, k1, k2 in scores[:m]]
 
 
-__all__ = ["run_search", "improve", "SearchOutcome", "renormalise"]
+__all__ = ["run_search", "improve", "state_moves", "inner_moves", "SearchOutcome", "renormalise"]

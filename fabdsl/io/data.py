@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import DataError, FabdslWarning
 
-KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "seed")
+KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed")
 
 
 @dataclass
@@ -26,6 +26,7 @@ class Dataset:
     rewards : (n, T) float or None
     states : (n, T) int or None (true states of simulated data; never read by fit)
     source : where the data came from, for messages
+    features : (n, T, F) float or None: the columns declared with ``model.features``
     """
 
     observations: np.ndarray
@@ -34,6 +35,7 @@ class Dataset:
     rewards: np.ndarray | None = None
     states: np.ndarray | None = None
     source: str = "<arrays>"
+    features: np.ndarray | None = None
 
     @property
     def n_sequences(self) -> int:
@@ -138,8 +140,31 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         states = np.asarray(states)
         if states.shape != (n, T):
             raise DataError(f"{source}: 'states' needs shape {(n, T)}, got {states.shape}")
+    features = _features(arrays, decl.variables.get("features"), n, T, mask, source)
     obs = np.where(mask[..., None], obs, np.nan)
-    return Dataset(obs, actions, lengths, rewards, states, source)
+    return Dataset(obs, actions, lengths, rewards, states, source, features)
+
+
+def _features(arrays, var, n, T, mask, source):
+    """The declared feature columns, finite inside every sequence; None if not declared."""
+    if var is None:
+        return None
+    if "features" not in arrays:
+        raise DataError(
+            f"{source}: key 'features' is missing, but the model declares feature columns "
+            f"({var.space.describe()}); found {sorted(arrays)}"
+        )
+    feats = _as_steps(arrays["features"], var.space, source, "features")
+    if feats.shape[:2] != (n, T):
+        raise DataError(
+            f"{source}: 'features' has shape {arrays['features'].shape}; expected (n, T, ...) "
+            f"with n = {n} and T = {T} as 'observations'"
+        )
+    bad = ~np.isfinite(feats).all(axis=-1) & mask
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise DataError(f"{source}: 'features' is not finite at sequence {i}, step {t}")
+    return np.where(mask[..., None], feats, 0.0)
 
 
 def _as_steps(arr, space, source, key) -> np.ndarray:

@@ -7,23 +7,6 @@ import numpy as np
 
 from ..errors import FabdslError
 
-ROLES = ("observation", "policy")
-
-
-def _family_for(bound_or_compiled, role):
-    compiled = getattr(bound_or_compiled, "compiled", bound_or_compiled)
-    return compiled.observation if role == "observation" else compiled.policy
-
-
-def family_params_to_json(fam, params: dict, k: int) -> dict:
-    """One state's free parameters: a float, or a list for vector data or parameters."""
-    out = {}
-    for p in fam.free:
-        row = np.asarray(params[p.name])[k]
-        scalar = p.size is None and fam.variable.space.dim is None
-        out[p.name] = float(row[0]) if scalar else [float(v) for v in np.ravel(row)]
-    return out
-
 
 def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -> dict:
     """`states`, `transition` and `initial` of a result file."""
@@ -38,7 +21,10 @@ def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -
         for role, _ in fams:  # every state object has both keys (spec §7)
             row[role] = {}
         for i, (role, fam) in enumerate(present):
-            row[role] = family_params_to_json(fam, params["emissions"][i], k)
+            row[role] = fam.state_to_json(params["emissions"][i], k)
+            chosen = getattr(fam, "complexity", None)  # families whose complexity is chosen
+            if chosen is not None:
+                row.setdefault("complexity", {})[role] = chosen(params["emissions"][i], k)
         rows.append(row)
     trans, init = compiled.transition_piece(), compiled.initial_piece()
     return {"states": rows, "transition": trans.to_json(params["transition"]),
@@ -78,30 +64,8 @@ def _params_from_json(compiled, obj, source):
     emissions = []
     for fam in compiled.families:
         role = fam.role if fam.role == "observation" else "policy"
-        params = {}
-        for p in fam.free:
-            cols = []
-            for r, row in enumerate(rows):
-                entry = row.get(role, {})
-                if p.name not in entry:
-                    raise FabdslError(
-                        f"{source}: state {r} (value {values[r]:g}) has no {role} parameter "
-                        f"{p.name!r}"
-                    )
-                cols.append(np.atleast_1d(np.asarray(entry[p.name], dtype=float)))
-            arr = np.array(cols)
-            want = fam.width if p.size is None else p.size
-            if arr.shape != (K, want):
-                raise FabdslError(
-                    f"{source}: {role} parameter {p.name!r} needs {want} entries per state"
-                )
-            if not np.all(p.constraint.feasible(arr if p.size else arr)):
-                raise FabdslError(
-                    f"{source}: {role} parameter {p.name!r} violates its constraint "
-                    f"{p.constraint.name}"
-                )
-            params[p.name] = arr
-        emissions.append(params)
+        entries = [row.get(role, {}) for row in rows]
+        emissions.append(fam.state_from_json(entries, role, values, source))
     trans, init = compiled.transition_piece(), compiled.initial_piece()
     transition = trans.from_json(obj["transition"], K)
     if init.learned and "initial" not in obj:

@@ -15,6 +15,7 @@ from typing import ClassVar
 import numpy as np
 import sympy as sp
 
+from ..errors import ModelError
 from .constraints import Constraint, positive, real, simplex
 
 
@@ -59,6 +60,12 @@ class Family:
     support: ClassVar[str | None] = "real"
 
     def __init__(self, **bindings):
+        if not isinstance(self.parameters, dict):  # a declaration check: the class itself
+            raise ModelError(
+                f"{type(self).__name__}.parameters must be a dict from parameter name to "
+                f"constraint, such as {{'loc': fd.real, 'scale': fd.positive}}; got "
+                f"{type(self.parameters).__name__} {self.parameters!r:.80}"
+            )
         unknown = sorted(set(bindings) - set(self.parameters))
         if unknown:
             raise TypeError(

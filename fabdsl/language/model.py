@@ -11,6 +11,7 @@ from ..errors import ModelError
 from .dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
 from .families import Family
 from .spaces import Discrete, Real
+from .structured import Structured
 
 WEIGHT_TRANSFORMS = ("shift", "exp", "raw")
 WEIGHT_NORMALISATIONS = ("mean", "none")
@@ -71,7 +72,7 @@ class Weights:
 class Variable:
     """A declared data column: its symbol(s), its space and the data-file key it is read from."""
 
-    role: str  # "action" or "observation"
+    role: str  # "action", "observation" or "features"
     key: str
     space: Real | Discrete
     symbols: tuple[sp.Symbol, ...]
@@ -127,6 +128,16 @@ class Model:
         """Declare the observation space; returns its sympy symbol (a tuple for a vector)."""
         return self._declare("observation", "observations", space, name)
 
+    def features(self, space: Real, name: str = "f"):
+        """Declare extra per-step feature columns (data key ``features``, shape (n, T, dim)).
+
+        They are covariates for feature policies such as `fd.LinearGaussian`; returns their
+        sympy symbols (a tuple for ``Real(dim)``).
+        """
+        if not isinstance(space, Real):
+            raise ModelError(f"model {self.name!r}: features must be fd.Real(dim), got {space!r}")
+        return self._declare("features", "features", space, name)
+
     def _declare(self, role, key, space, name):
         if role in self.variables:
             raise ModelError(f"model {self.name!r} declares its {role} space twice")
@@ -163,10 +174,10 @@ class Model:
             raise ModelError(
                 f"model {self.name!r}: {symbol!r} is not the declared {role} symbol {var.symbol!r}"
             )
-        if not isinstance(family, Family):
+        if not isinstance(family, (Family, Structured)):
             raise ModelError(
                 f"model {self.name!r}: the {role} family must be an fd family such as "
-                f"fd.Normal(...), got {family!r}"
+                f"fd.Normal(...), fd.Mixture(...) or fd.LinearGaussian(...), got {family!r}"
             )
         if var.family is not None:
             raise ModelError(f"model {self.name!r} gives the {role} a family twice")
