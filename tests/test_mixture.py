@@ -250,3 +250,19 @@ def test_bimodal_state_gets_two_components():
     assert selected_J(res) == [1, 2, 1]
     comps = res.parameters()["states"][1]["policy"]["components"]
     np.testing.assert_allclose(sorted(c["loc"] for c in comps), [-1.5, 2.5], atol=0.2)
+
+
+def test_declaration_errors_and_check_output():
+    with pytest.raises(fd.ModelError, match="takes a family"):
+        fd.Mixture("Normal")
+    with pytest.raises(fd.ModelError, match="no free parameter"):
+        fd.Mixture(fd.Normal(loc=0, scale=1))
+    with pytest.raises(fd.ModelError, match="max_components=0"):
+        fd.Mixture(fd.Normal(), max_components=0)
+    with pytest.raises(fd.ModelError, match="min_weight"):
+        fd.Mixture(fd.Normal(), min_weight=1.5)
+    cm = compile_model(fd.load_model(ROOT / "models" / "paper_synthetic_mixture.py").declaration)
+    text = cm.describe()
+    assert "free parameters per state: 3*J_k - 1" in text
+    assert "at most 5 components per state" in text
+    assert "each component: closed-form" in text
