@@ -41,13 +41,14 @@ class FitOptions:
     finalists: int = 2  # candidates run to convergence per search round
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
+    jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
 
     def __post_init__(self):
         if self.criterion not in CRITERIA:
             raise ValueError(f"criterion {self.criterion!r}: expected one of {CRITERIA}")
         if self.init not in INITS:
             raise ValueError(f"init {self.init!r}: expected one of {', '.join(INITS)}")
-        for name in ("restarts", "max_iter", "screen_iter", "finalists"):
+        for name in ("restarts", "max_iter", "screen_iter", "finalists", "jobs"):
             if not (isinstance(getattr(self, name), (int, np.integer))
                     and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer of at least 1, "
@@ -254,7 +255,9 @@ class Engine:
             "transition": p.transition.restrict(state.params["transition"], keep),
             "initial": p.initial.restrict(state.params["initial"], keep),
         }
-        q = (state.q if q is None else q)[..., keep]
+        # fancy indexing on the last axis leaves a transposed layout: keep q C-ordered, so
+        # that sums over it run in one order wherever the state travels (see `jobs`)
+        q = np.ascontiguousarray((state.q if q is None else q)[..., keep])
         q = renormalise(q, self.mask)
         return PathState(state.states[keep], params, q, None, -np.inf, False, state.n_iter,
                          list(state.history))

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .fabps import Engine, FitOptions, PathState, renormalise
+from .parallel import Runner
 
 
 @dataclass
@@ -22,33 +23,50 @@ class SearchOutcome:
 
 
 def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
-    """Best of `options.restarts` seeded FAB paths, each improved by moves."""
+    """Best of `options.restarts` seeded FAB paths, each improved by moves.
+
+    With ``options.jobs`` > 1 the restarts run in parallel when there are several, and
+    otherwise the move candidates of each search round do; the outcome is the serial one.
+    """
     engine = Engine(problem, options, progress)
     seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
+    with Runner(engine, options.jobs) as runner:
+        if len(seeds) > 1:
+            paths = runner.map(run_restart, [(r, seed, None) for r, seed in enumerate(seeds)])
+        else:
+            paths = [run_restart(engine, 0, seeds[0], runner)]
     best, finals, best_moves = None, [], []
-    for r, seed in enumerate(seeds):
-        rng = np.random.default_rng(seed)
-        state = engine.iterate(engine.start(rng, r), options.max_iter, tag=f"restart {r}")
-        moves = []
-        if options.moves and engine.penalised:
-            state, moves = improve(engine, state)
+    for r, (state, moves) in enumerate(paths):
         finals.append({"restart": r, "wfic": state.wfic, "n_states": state.K})
         if best is None or state.wfic > best.wfic:
             best, best_moves = state, moves
     return SearchOutcome(best, finals, best_moves)
 
 
-def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
+def run_restart(engine: Engine, r: int, seed: np.random.SeedSequence,
+                runner: Runner | None = None) -> tuple[PathState, list]:
+    """One restart: its seeded start, the FAB path, then the moves."""
+    rng = np.random.default_rng(seed)
+    state = engine.iterate(engine.start(rng, r), engine.opt.max_iter, tag=f"restart {r}")
+    moves = []
+    if engine.opt.moves and engine.penalised:
+        state, moves = improve(engine, state, runner)
+    return state, moves
+
+
+def improve(engine: Engine, state: PathState,
+            runner: Runner | None = None) -> tuple[PathState, list]:
     """Greedy moves until no candidate raises the criterion.
 
     State moves are tried first; moves inside states (mixture components) only when no
     state move helps, so that the many inner candidates are not screened at every round.
     """
+    runner = runner or Runner(engine)
     accepted = []
     while True:
-        moved = _best_move(engine, state, state_moves(engine, state))
+        moved = _best_move(runner, state, state_moves(engine, state))
         if moved is None:
-            moved = _best_move(engine, state, inner_moves(engine, state))
+            moved = _best_move(runner, state, inner_moves(engine, state))
         if moved is None:
             break
         label, best = moved
@@ -62,18 +80,22 @@ def improve(engine: Engine, state: PathState) -> tuple[PathState, list]:
     return state, accepted
 
 
-def _best_move(engine: Engine, state: PathState, candidates):
+def _iterate(engine: Engine, state: PathState, max_iter: int, tag: str, tol: float | None):
+    return engine.iterate(state, max_iter, tag=tag, tol=tol)
+
+
+def _best_move(runner: Runner, state: PathState, candidates):
     """Screen the candidates, run the best to convergence; the best if it beats `state`."""
     if not candidates:
         return None
-    opt = engine.opt
-    screened = [(label, engine.iterate(c, opt.screen_iter, tag=label))
-                for label, c in candidates]
-    screened.sort(key=lambda lc: lc[1].wfic, reverse=True)
+    opt = runner.engine.opt
+    labels = [label for label, _ in candidates]
+    runs = runner.map(_iterate, [(c, opt.screen_iter, label, None) for label, c in candidates])
+    screened = sorted(zip(labels, runs, strict=True), key=lambda lc: lc[1].wfic, reverse=True)
     tol = max(opt.tol, opt.search_tol)
-    finals = [(label, engine.iterate(c, opt.max_iter, tag=label, tol=tol))
-              for label, c in screened[: opt.finalists]]
-    label, best = max(finals, key=lambda lc: lc[1].wfic)
+    top = screened[: opt.finalists]
+    runs = runner.map(_iterate, [(c, opt.max_iter, label, tol) for label, c in top])
+    label, best = max(zip([lc[0] for lc in top], runs, strict=True), key=lambda lc: lc[1].wfic)
     if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
         return None
     return label, best
@@ -146,4 +168,5 @@ def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, i
     return [(k1, k2) for _, k1, k2 in scores[:m]]
 
 
-__all__ = ["run_search", "improve", "state_moves", "inner_moves", "SearchOutcome", "renormalise"]
+__all__ = ["run_search", "run_restart", "improve", "state_moves", "inner_moves",
+           "SearchOutcome", "renormalise"]

@@ -1,0 +1,47 @@
+"""``jobs``: restarts and move candidates on several processes give the serial result."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fabdsl as fd
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "examples" / "paper_synthetic.npz"
+
+
+def same_fit(a, b):
+    assert a.wfic == b.wfic  # bit for bit
+    assert [h["wfic"] for h in a.history] == [h["wfic"] for h in b.history]
+    assert a.events == b.events and a.restarts == b.restarts
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.q, b.q)
+    for pa, pb in zip(a.params["emissions"], b.params["emissions"], strict=True):
+        assert pa.keys() == pb.keys()
+        for key in pa:
+            np.testing.assert_array_equal(pa[key], pb[key])
+
+
+@pytest.mark.parametrize("restarts", [1, 2])
+def test_jobs_give_the_serial_result(restarts):
+    """restarts = 2: the restarts run in parallel; restarts = 1: the move candidates do."""
+    model = fd.load_model(ROOT / "models" / "paper_synthetic.py")
+    serial = fd.fit(model, DATA, restarts=restarts, seed=3, jobs=1)
+    parallel = fd.fit(model, DATA, restarts=restarts, seed=3, jobs=2)
+    assert any(e.get("event") == "move" for e in serial.events)  # moves were searched
+    same_fit(serial, parallel)
+
+
+def test_jobs_with_a_mixture_policy():
+    model = fd.load_model(ROOT / "models" / "paper_synthetic_mixture.py")
+    kw = {"restarts": 1, "seed": 0, "max_states": 4, "criterion": "fic"}
+    same_fit(fd.fit(model, DATA, jobs=1, **kw), fd.fit(model, DATA, jobs=2, **kw))
+
+
+def test_jobs_must_be_a_positive_integer():
+    model = fd.load_model(ROOT / "models" / "paper_synthetic.py")
+    with pytest.raises(fd.FabdslError, match="jobs must be an integer of at least 1"):
+        fd.fit(model, DATA, jobs=0)
