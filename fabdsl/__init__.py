@@ -22,6 +22,19 @@ __all__ = [
 ]
 
 from .api import FABPS, fit, load_data, load_model, simulate  # noqa: E402
-from .result import FitResult  # noqa: E402
+from .result import FitResult, read_result  # noqa: E402
 
-__all__ += ["FABPS", "FitResult", "fit", "load_data", "load_model", "simulate"]
+__all__ += ["FABPS", "FitResult", "fit", "load_data", "load_model", "read_result", "simulate"]
+
+from .agent import (  # noqa: E402
+    Agent,
+    AgentBatch,
+    Environment,
+    Evaluation,
+    evaluate,
+    evaluate_oracle,
+)
+from .baselines import fit_bic, fit_cv  # noqa: E402
+
+__all__ += ["Agent", "AgentBatch", "Environment", "Evaluation", "evaluate", "evaluate_oracle",
+            "fit_bic", "fit_cv"]

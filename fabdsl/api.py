@@ -61,7 +61,9 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         A data file path, a dict of arrays, or a `Dataset`.
     criterion
         ``wfic`` (reward-weighted, default), ``fic`` (all weights 1) or ``ml`` (no penalty,
-        fixed K: plain EM).
+        fixed K: plain EM); or a baseline: ``bic`` (`fabdsl.baselines.fit_bic`) or ``cv``
+        (`fabdsl.baselines.fit_cv`), which take the options ``k_range``, ``j_range`` (and
+        ``folds``); their K range defaults to 1..`max_states`, and `moves` is ignored.
     max_states
         Start from this many states (default: the model's maximum).
     restarts
@@ -75,6 +77,9 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     """
     model = load_model(model)
     data = load_data(data, model)
+    if criterion in ("bic", "cv"):
+        return _baseline(model, data, criterion, max_states, restarts, seed, max_iter, tol,
+                         progress, options)
     opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, options)
     bound = model.bind(data)
     started = time.perf_counter()
@@ -93,6 +98,24 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         data_info={"source": data.source, "n_sequences": data.n_sequences,
                    "n_steps": data.n_steps, "max_length": data.max_length},
     )
+
+
+def _baseline(model, data, criterion, max_states, restarts, seed, max_iter, tol, progress,
+              options) -> FitResult:
+    """A grid-search baseline through `fit`: max_states bounds the default K range."""
+    from . import baselines  # imports this module: only when asked for
+
+    options = dict(options)
+    k_range = options.pop("k_range", None)
+    if k_range is None and max_states is not None:
+        k_range = range(1, int(max_states) + 1)
+    j_range = options.pop("j_range", None)
+    if criterion == "bic":
+        return baselines.fit_bic(model, data, k_range, j_range, restarts=restarts, seed=seed,
+                                 max_iter=max_iter, tol=tol, progress=progress, **options)
+    folds = options.pop("folds", 5)
+    return baselines.fit_cv(model, data, k_range, j_range, folds=folds, restarts=restarts,
+                            seed=seed, max_iter=max_iter, tol=tol, progress=progress, **options)
 
 
 def _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, extra):

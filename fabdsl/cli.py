@@ -1,9 +1,11 @@
-"""The ``fabdsl`` command line: fit, simulate, check. A thin layer over `fabdsl.api`."""
+"""The ``fabdsl`` command line: fit, simulate, check, evaluate. A thin layer over
+`fabdsl.api`, `fabdsl.agent` and `fabdsl.baselines`."""
 
 from __future__ import annotations
 
 import argparse
 import io
+import json
 import sys
 import time
 import warnings
@@ -11,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, api
+from . import __version__, agent, api
 from .errors import FabdslError, FabdslWarning
 from .io.atomic import write_atomic
 
@@ -54,7 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", metavar="DATA", help="data file (.npz)")
     p.add_argument("--out", "-o", metavar="RESULT", help="write the result file (.json)")
     p.add_argument("--max-states", type=int, metavar="K", help="start from K states")
-    p.add_argument("--criterion", choices=["wfic", "fic", "ml"], default="wfic")
+    p.add_argument("--criterion", choices=["wfic", "fic", "ml", "bic", "cv"], default="wfic",
+                   help="bic and cv: the baselines, ML fits over a grid of K (and J)")
+    p.add_argument("--k-range", type=int, nargs=2, metavar=("KMIN", "KMAX"),
+                   help="bic/cv: numbers of states to fit (default 1 to --max-states or the "
+                        "model's maximum)")
+    p.add_argument("--j-range", type=int, nargs=2, metavar=("JMIN", "JMAX"),
+                   help="bic/cv with a mixture policy: components per state (default 1 to "
+                        "its max_components)")
+    p.add_argument("--folds", type=int, default=5, metavar="F",
+                   help="cv: folds over sequences (default 5)")
     p.add_argument("--restarts", type=int, default=3, metavar="R")
     p.add_argument("--seed", type=int, default=0, metavar="S")
     p.add_argument("--max-iter", type=int, default=300, metavar="N")
@@ -78,6 +89,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the rewards of the true states as 'rewards'")
     p.add_argument("-o", "--out", required=True, metavar="DATA", help="output .npz")
     p.set_defaults(run=run_simulate)
+
+    p = sub.add_parser("evaluate",
+                       help="run belief-driven agents of a fitted model in the true environment")
+    p.add_argument("result", metavar="RESULT", help="result file (.json) of fabdsl fit")
+    p.add_argument("--env", required=True, metavar="ENV_MODEL",
+                   help="model file of the true environment (with a reward expression)")
+    p.add_argument("--params", required=True, metavar="JSON",
+                   help="the environment's true parameters: a truth or result file")
+    p.add_argument("--model", metavar="MODEL",
+                   help="model file RESULT was fitted with (default: ENV_MODEL)")
+    p.add_argument("--agents", type=int, default=100, metavar="N", help="agents (default 100)")
+    p.add_argument("--steps", type=int, default=100, metavar="T",
+                   help="steps per agent (default 100)")
+    p.add_argument("--seed", type=int, default=0, metavar="S")
+    p.add_argument("--oracle", action="store_true",
+                   help="also evaluate the true policy of the state (it sees the state)")
+    p.add_argument("--json", metavar="OUT", help="write the evaluation (.json)")
+    p.set_defaults(run=run_evaluate)
 
     p = sub.add_parser("check", help="compile a model and print what was derived")
     p.add_argument("model", metavar="MODEL")
@@ -124,12 +153,12 @@ def run_fit(args) -> int:
     data = api.load_data(args.data, model)
     if args.out:
         _check_writable(args.out, "result file")
+    extra = _baseline_options(args)
     progress = None if args.quiet else Progress()
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,
                          restarts=args.restarts, seed=args.seed, max_iter=args.max_iter,
-                         tol=args.tol, moves=not args.no_moves, merge=args.merge,
-                         progress=progress)
+                         tol=args.tol, moves=not args.no_moves, progress=progress, **extra)
     finally:
         if progress is not None:
             progress.close()
@@ -139,6 +168,56 @@ def run_fit(args) -> int:
         print(result.summary())
         if args.out:
             print(f"result written to {args.out}")
+    return 0
+
+
+def _baseline_options(args) -> dict:
+    """The options of the chosen criterion; grid options without a baseline are errors."""
+    baseline = args.criterion in ("bic", "cv")
+    for flag, value in (("--k-range", args.k_range), ("--j-range", args.j_range)):
+        if value is not None and not baseline:
+            raise FabdslError(f"{flag} needs --criterion bic or cv (the grid baselines)")
+    if not baseline:
+        return {"merge": args.merge}
+    if args.merge or args.no_moves:
+        raise FabdslError(f"--criterion {args.criterion} fits each grid point by plain EM "
+                          f"without moves; drop --merge and --no-moves")
+    out = {}
+    for key, value in (("k_range", args.k_range), ("j_range", args.j_range)):
+        if value is not None:
+            lo, hi = value
+            if not 1 <= lo <= hi:
+                raise FabdslError(f"--{key.replace('_', '-')} {lo} {hi}: expected "
+                                  f"1 <= min <= max")
+            out[key] = range(lo, hi + 1)
+    if args.criterion == "cv":
+        out["folds"] = args.folds
+    return out
+
+
+def run_evaluate(args) -> int:
+    for flag, value in (("--agents", args.agents), ("--steps", args.steps)):
+        if value < 1:
+            raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
+    env_model = api.load_model(args.env)
+    agent_model = api.load_model(args.model) if args.model else env_model
+    if args.json:
+        _check_writable(args.json, "evaluation file")
+    evaluation = agent.evaluate(args.result, env_model, args.params, n_agents=args.agents,
+                                n_steps=args.steps, seed=args.seed, model=agent_model)
+    print(f"agent: {evaluation.agent}")
+    print(f"environment: {evaluation.environment}")
+    print(evaluation.summary())
+    out = {"agent": evaluation.to_dict()}
+    if args.oracle:
+        oracle = agent.evaluate_oracle(env_model, args.params, n_agents=args.agents,
+                                       n_steps=args.steps, seed=args.seed)
+        print("oracle (sees the true state): " + oracle.summary())
+        out["oracle"] = oracle.to_dict()
+    if args.json:
+        text = json.dumps(out, indent=1)
+        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file")
+        print(f"evaluation written to {args.json}")
     return 0
 
 

@@ -32,6 +32,9 @@ class FitResult:
     history : list of dict
         One entry per iteration of the kept search path: ``iteration``, ``wfic``,
         ``n_states``, ``stage``; `events` holds the shrinkages and accepted moves.
+    grid : list of dict or None
+        For the BIC and cross-validation baselines: every grid point's score
+        (``n_states``, ``n_components``, ``log_likelihood``, ``n_params``, ``bic``, ...).
     """
 
     model: object  # CompiledModel
@@ -51,6 +54,7 @@ class FitResult:
     seconds: float
     weights: dict
     data_info: dict
+    grid: list | None = None  # baselines (fabdsl.baselines): one entry per (K, J) fitted
 
     @property
     def n_states(self) -> int:
@@ -100,6 +104,8 @@ class FitResult:
             "events": self.events,
             "history": self.history,
         }
+        if self.grid is not None:
+            out["grid"] = self.grid
         return _finite(out)
 
     def save(self, path: str | Path) -> None:
@@ -136,7 +142,28 @@ class FitResult:
         if moves:
             lines.append("accepted moves: " + "; ".join(
                 f"{m['move']} ({m['wfic_after'] - m['wfic_before']:+.1f})" for m in moves))
+        if self.grid:
+            lines.extend(_grid_lines(self.grid))
         return "\n".join(lines)
+
+
+def _grid_lines(grid: list) -> list[str]:
+    """The baseline's grid as a table: one row per (K, J) fitted."""
+    cols = [c for c in ("n_states", "n_components", "log_likelihood", "n_params", "bic",
+                        "cv_log_likelihood", "seconds") if c in grid[0]]
+    head = {"n_states": "K", "n_components": "J", "log_likelihood": "log-lik",
+            "n_params": "D", "bic": "BIC", "cv_log_likelihood": "held-out log-lik",
+            "seconds": "s"}
+    out = ["grid: " + "  ".join(f"{head[c]:>{_width(c)}}" for c in cols)]
+    for row in grid:
+        out.append("      " + "  ".join(
+            f"{row[c]:>{_width(c)}.2f}" if isinstance(row[c], float) else f"{row[c]:>{_width(c)}}"
+            for c in cols))
+    return out
+
+
+def _width(col: str) -> int:
+    return {"n_states": 2, "n_components": 2, "n_params": 4, "seconds": 6}.get(col, 16)
 
 
 def _fmt(value) -> str:
