@@ -32,7 +32,6 @@ from scipy import stats as sps
 
 from .api import load_model
 from .compiler.linear import CompiledLinearGaussian
-from .compiler.mixture import PREFIX, CompiledMixture, logsumexp
 from .compiler.model import CompiledModel
 from .compiler.symbolic import broadcast
 from .errors import FabdslError, FabdslWarning
@@ -129,20 +128,6 @@ def _output(draws: np.ndarray, space) -> np.ndarray:
     return out.astype(np.int64) if space.discrete else out
 
 
-def _mixture_log_density(mix: CompiledMixture, x, values, params) -> np.ndarray:
-    """log Σ_j c_kj f(x | θ_kj) as (N, K); the compiled mixture has this only on bound data."""
-    K = len(values)
-    J = params["weights"].shape[1]
-    flat = {n[len(PREFIX):]: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:])
-            for n, v in params.items() if n.startswith(PREFIX)}
-    logs = mix.component.log_density(x, np.tile(values, J), flat)
-    logs = logs.reshape(-1, J, K).transpose(1, 0, 2)  # (J, N, K)
-    with np.errstate(divide="ignore"):
-        log_c = np.log(params["weights"]).T[:, None, :]
-    joint = np.where((params["active"] > 0).T[:, None, :], logs + log_c, -np.inf)
-    return logsumexp(joint)
-
-
 # ---- agents ----------------------------------------------------------------------------------
 
 class AgentBatch:
@@ -219,10 +204,7 @@ class AgentBatch:
         seen = ~np.isnan(x).any(axis=1)
         if seen.any():
             obs, p = self.model.observation, self.params["emissions"][0]
-            if isinstance(obs, CompiledMixture):
-                out[seen] = _mixture_log_density(obs, x[seen], self.values, p)
-            else:
-                out[seen] = obs.log_density(x[seen], self.values, p)
+            out[seen] = obs.log_density(x[seen], self.values, p)
         return out
 
     def transition_matrices(self, actions: np.ndarray) -> np.ndarray:

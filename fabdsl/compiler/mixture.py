@@ -63,6 +63,29 @@ class CompiledMixture:
     def bind(self, x: np.ndarray, mask: np.ndarray, weighted: bool, data) -> MixtureEmission:
         return MixtureEmission(self, x, mask, weighted)
 
+    # ---- densities -------------------------------------------------------------------------
+    # Inner arrays are (J, N, K): reductions over the component then run over whole
+    # contiguous slices. Component parameters are stored (K, J, ...) and handed to the
+    # component family flattened component-major, as J * K pseudo-states.
+    def flat(self, params: dict) -> dict:
+        """Component parameters as (J * K, ...) pseudo-states, component-major."""
+        return {n: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:])
+                for n, v in _component_params(params).items()}
+
+    def component_logs(self, x: np.ndarray, values: np.ndarray, params: dict) -> np.ndarray:
+        """log f(x_n | theta_kj) as (J, N, K) for data x (N, width)."""
+        J, K = params["weights"].shape[1], len(values)
+        flat = self.component.log_density(x, np.tile(values, J), self.flat(params))
+        return np.ascontiguousarray(flat.reshape(-1, J, K).transpose(1, 0, 2))
+
+    def log_density(self, x: np.ndarray, values: np.ndarray, params: dict) -> np.ndarray:
+        """log sum_j c_kj f(x_n | theta_kj) as (N, K)."""
+        with np.errstate(divide="ignore"):
+            log_c = np.log(params["weights"]).T[:, None, :]
+        active = (params["active"] > 0).T[:, None, :]
+        return logsumexp(np.where(active, self.component_logs(x, values, params) + log_c,
+                                  -np.inf))
+
     # ---- parameters as JSON ------------------------------------------------------------
     def state_to_json(self, params: dict, k: int) -> dict:
         """{"weights": [...], "components": [{...}, ...]} of the active components."""
@@ -152,21 +175,15 @@ class MixtureEmission(Emission):
     def state_dims(self, params: dict, K: int) -> np.ndarray:
         return np.sum(params["active"] > 0, axis=1) - 1.0
 
-    # Inner arrays are (J, N, K): reductions over the component then run over whole
-    # contiguous slices. Component parameters are stored (K, J, ...) and handed to the
-    # component family flattened component-major, as J * K pseudo-states.
     def _flat(self, params: dict) -> dict:
-        return {n: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:])
-                for n, v in _component_params(params).items()}
+        return self.compiled.flat(params)
 
     def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
         return np.swapaxes(arr.reshape(self.J, K, *arr.shape[1:]), 0, 1)
 
     def _component_logs(self, params: dict, values: np.ndarray) -> np.ndarray:
-        """log f(x_n | theta_kj) as (J, N, K)."""
-        K = len(values)
-        flat = self.comp.log_density(self.x, np.tile(values, self.J), self._flat(params))
-        return np.ascontiguousarray(flat.reshape(-1, self.J, K).transpose(1, 0, 2))
+        """log f(x_n | theta_kj) as (J, N, K) on this emission's observed steps."""
+        return self.compiled.component_logs(self.x, values, params)
 
     def _log_joint(self, params, values, penalise: bool, active=None) -> np.ndarray:
         """log c_kj + log f_kj (+ the FAB factor of each component), -inf where inactive.
