@@ -3,7 +3,10 @@
 Each exposes what the engine needs and nothing family-specific leaks out:
 ``matrices`` (transition probabilities for a block of steps), ``accumulate`` (expected
 counts from pairwise posteriors), ``mstep``, ``expected_loglik``, the free-parameter
-counts (per from-state and global) and ``restrict`` (pruning states).
+counts (per from-state and global) and ``restrict`` (pruning states). For the compiled
+forward-backward kernel they also give ``indexed``: a stack of the distinct transition
+matrices and, per step, which one applies, with ``accumulate_counts`` taking the
+expected pairwise counts summed per matrix.
 """
 
 from __future__ import annotations
@@ -97,6 +100,13 @@ class TabularTransition:
     def new_stats(self, K: int) -> np.ndarray:
         return np.zeros((self.n_actions, K, K))
 
+    def indexed(self, params, values) -> tuple[np.ndarray, np.ndarray | None]:
+        """(M, K, K) matrices, one per previous action, and the (n, T) previous actions."""
+        return params["probs"], (self.prev_actions if self.by_action else None)
+
+    def accumulate_counts(self, stats, counts) -> None:
+        stats += counts
+
     def accumulate(self, stats, t0, t1, xi) -> None:
         """Add expected transition counts; xi is (n, t1 - t0, K, K)."""
         if not self.by_action:
@@ -150,8 +160,8 @@ class NearestRankTransition:
         self._target = lambdify([state, *action_symbols], target)
         self.prev_actions = prev_actions  # (n, T, width): action at t-1 stored at column t
         self.departures = float(np.sum(np.maximum(lengths - 1, 0)))
-        self._ranks_for = None
-        self._ranks = None
+        self._patterns_for = None
+        self._patterns = None
 
     def describe(self) -> str:
         return self.spec.describe()
@@ -168,13 +178,52 @@ class NearestRankTransition:
     def init_params(self, K, values) -> dict:
         return {"probs": np.full(K, 1.0 / K)}
 
-    def ranks(self, values: np.ndarray) -> np.ndarray:
-        """rank[i, t, k', k]: how near state k is to the target from k' at step t (0 = nearest)."""
+    def patterns(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The distinct rank matrices (M, K', K) and, per step, which one applies (n, T).
+
+        rank[k', k] says how near state k is to the target from k' (0 = nearest). Ranks
+        depend only on the state values and the actions, so they are found once per state
+        set; there are at most about K^3 distinct ones (the target crosses a midpoint of
+        two values), whatever the number of steps. Found block by block, so no
+        (n, T, K, K) array is held.
+        """
         key = tuple(values.tolist())
-        if self._ranks_for != key:
-            self._ranks = self._ranks_from(values, self.prev_actions)
-            self._ranks_for = key
-        return self._ranks
+        if self._patterns_for != key:
+            self._patterns = self._find_patterns(values)
+            self._patterns_for = key
+        return self._patterns
+
+    def _find_patterns(self, values):
+        n, T = self.prev_actions.shape[:2]
+        K = len(values)
+        index = np.zeros((n, T), dtype=np.int64)
+        seen: dict[bytes, int] = {}
+        stack = []
+        step = max(1, 2**22 // max(1, n * K * K))
+        for t0 in range(1, T, step):
+            t1 = min(T, t0 + step)
+            ranks = self._ranks_from(values, self.prev_actions[:, t0:t1]).astype(np.uint8)
+            rows = np.ascontiguousarray(ranks.reshape(-1, K * K))
+            codes, first, inverse = np.unique(rows.view(np.dtype((np.void, K * K))),
+                                              return_index=True, return_inverse=True)
+            local = np.empty(len(codes), dtype=np.int64)
+            for u, (code, at) in enumerate(zip(codes, first, strict=True)):
+                b = code.tobytes()
+                if b not in seen:
+                    seen[b] = len(stack)
+                    stack.append(rows[at].reshape(K, K))
+                local[u] = seen[b]
+            index[:, t0:t1] = local[inverse.reshape(-1)].reshape(n, t1 - t0)
+        ranks = np.array(stack, dtype=np.int64) if stack else np.zeros((1, K, K), np.int64)
+        return ranks, index
+
+    def indexed(self, params, values) -> tuple[np.ndarray, np.ndarray]:
+        ranks, index = self.patterns(values)
+        return params["probs"][ranks], index
+
+    def accumulate_counts(self, stats, counts) -> None:
+        ranks, _ = self._patterns
+        stats += np.bincount(ranks.ravel(), weights=counts.ravel(), minlength=len(stats))
 
     def _ranks_from(self, values, actions):
         """Ranks for actions of shape (..., width): (..., K', K)."""
@@ -190,15 +239,17 @@ class NearestRankTransition:
         return params["probs"][rows]
 
     def matrices(self, params, values, t0, t1):
-        return params["probs"][self.ranks(values)[:, t0:t1]]
+        ranks, index = self.patterns(values)
+        return params["probs"][ranks[index[:, t0:t1]]]
 
     def new_stats(self, K):
         return np.zeros(K)
 
     def accumulate(self, stats, t0, t1, xi):
         """Expected counts per rank; the ranks are those of the last `matrices` call."""
-        ranks = self._ranks[:, t0:t1]
-        stats += np.bincount(ranks.ravel(), weights=xi.ravel(), minlength=len(stats))
+        ranks, index = self._patterns
+        stats += np.bincount(ranks[index[:, t0:t1]].ravel(), weights=xi.ravel(),
+                             minlength=len(stats))
 
     def mstep(self, stats, values):
         return {"probs": _normalise_rows(stats)}

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from . import fb_compiled
 from .criterion import PenaltyTerm, fab_log_factor, penalty
 from .forward_backward import forward_backward
 from .problem import Problem
@@ -20,6 +21,7 @@ from .weights import reward_to_go, transform
 
 CRITERIA = ("wfic", "fic", "ml")
 INITS = ("auto", "kmeans", "random")
+KERNELS = ("auto", "compiled", "numpy")
 
 
 @dataclass
@@ -42,12 +44,19 @@ class FitOptions:
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
     jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
+    # forward-backward: "compiled" (numba, the `fast` extra), "numpy", or "auto" (compiled
+    # when numba is installed); the two agree to rounding (tests/test_kernels.py)
+    kernel: str = "auto"
 
     def __post_init__(self):
         if self.criterion not in CRITERIA:
             raise ValueError(f"criterion {self.criterion!r}: expected one of {CRITERIA}")
         if self.init not in INITS:
             raise ValueError(f"init {self.init!r}: expected one of {', '.join(INITS)}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel {self.kernel!r}: expected one of {', '.join(KERNELS)}")
+        if self.kernel == "compiled" and not fb_compiled.available():
+            raise ValueError("kernel 'compiled' needs numba: pip install 'fabdsl[fast]'")
         for name in ("restarts", "max_iter", "screen_iter", "finalists", "jobs"):
             if not (isinstance(getattr(self, name), (int, np.integer))
                     and getattr(self, name) >= 1):
@@ -94,6 +103,8 @@ class Engine:
         self.n_steps = int(self.mask.sum())
         self._fixed_w = None
         self.nested = any(e.nested for e in problem.emissions)
+        self.compiled_kernel = options.kernel == "compiled" or (
+            options.kernel == "auto" and fb_compiled.available())
 
     @property
     def reward_weighted(self) -> bool:
@@ -203,10 +214,16 @@ class Engine:
         trans, tp = self.p.transition, params["transition"]
         stats = trans.new_stats(K)
         log_p0 = self.p.initial.log_probs(params["initial"])
-        q, log_z = forward_backward(
-            log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1), self.p.lengths,
-            lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
-        )
+        if self.compiled_kernel:
+            A, index = trans.indexed(tp, values)
+            q, log_z, counts = fb_compiled.forward_backward_indexed(
+                log_e, log_p0, A, index, self.p.lengths)
+            trans.accumulate_counts(stats, counts)
+        else:
+            q, log_z = forward_backward(
+                log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1),
+                self.p.lengths, lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
+            )
         expected = (np.sum(q * log_e) + np.sum(q[:, 0] * log_p0)
                     + trans.expected_loglik(stats, tp))
         entropy = float(np.sum(log_z) - expected)

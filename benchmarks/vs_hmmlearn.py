@@ -1,0 +1,355 @@
+"""EM on a K = 8 one-dimensional Gaussian HMM: fabdsl's forward-backward paths vs hmmlearn.
+
+The cases of issue 4: 400 sequences x 30 steps and 1 sequence x 1 000 000 steps (--quick:
+1 x 100 000), simulated from one model; every path starts from the same preset parameters.
+For each path, the median over repeats of the seconds per E-step and per EM iteration
+(E-step + closed-form Gaussian, initial and transition M-step, hmmlearn's priors):
+
+- hmmlearn scaling / log: ``GaussianHMM._do_estep`` + ``_do_mstep``, the body of its
+  ``fit`` loop, timed per iteration;
+- fabdsl numpy FB: numpy emission matrix + fabdsl.engine.forward_backward + numpy statistics;
+- fabdsl numba indexed: numpy emission matrix + fb_compiled.forward_backward_indexed;
+- fabdsl numba fused: fb_compiled.gaussian_em_stats (emissions and statistics in the kernel).
+
+Every path's log-likelihood at the preset parameters is checked against hmmlearn's (scaling)
+to 1e-8 relative, and the parameters after one iteration are compared. Then the peak memory
+of the fused E-step on 10^6 and (unless --quick) 10^7 steps, each in a fresh process.
+
+    python benchmarks/vs_hmmlearn.py [--quick] [--repeats 5] [--budget 40] [--blas-threads 1]
+
+BLAS is limited to one thread by default (threadpoolctl): OpenBLAS's idle workers spin for
+a while after each call, and on a 2-core machine they took a core from the numba threads of
+the path timed next (fused E-step on 1 x 100 000: 16 ms instead of 7 ms). hmmlearn's own
+times were the same either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable
+
+import numpy as np
+
+K = 8
+STAY = 0.9  # simulated chain: stay with STAY, else jump to a uniformly chosen other state
+TRUE_MEANS = np.linspace(-7.0, 7.0, K)
+TRUE_SDS = np.linspace(0.6, 1.0, K)
+COVARS_PRIOR = 1e-2  # hmmlearn's GaussianHMM defaults, so both M-steps agree
+LOG_HALF_2PI = 0.5 * np.log(2 * np.pi)
+_BLAS_LIMIT = None
+
+
+def simulate(n: int, T: int, seed: int = 0) -> np.ndarray:
+    """(n, T) observations of the sticky chain: runs of geometric length, vectorised."""
+    rng = np.random.default_rng(seed)
+    total = n * T
+    runs = rng.geometric(1 - STAY, size=int(total * (1 - STAY) * 1.2) + 100)
+    while runs.sum() < total:
+        runs = np.concatenate([runs, rng.geometric(1 - STAY, size=len(runs))])
+    jumps = rng.integers(1, K, size=len(runs))
+    jumps[0] = rng.integers(K)
+    states = np.repeat(np.cumsum(jumps) % K, runs)[:total]
+    x = TRUE_MEANS[states] + TRUE_SDS[states] * rng.standard_normal(total)
+    return x.reshape(n, T)
+
+
+def preset() -> dict:
+    """The parameters every path starts from: near, but not at, the truth."""
+    A = np.full((K, K), 0.2 / (K - 1))
+    np.fill_diagonal(A, 0.8)
+    return {"p0": np.full(K, 1.0 / K), "A": A, "means": TRUE_MEANS + 0.3,
+            "sds": np.full(K, 1.2)}
+
+
+def mstep(first, counts, g0, g1, g2) -> dict:
+    """hmmlearn's GaussianHMM M-step with its default priors (covars_prior = 1e-2)."""
+    means = g1 / g0
+    var = (COVARS_PRIOR + g2 - 2 * means * g1 + means**2 * g0) / np.maximum(g0, 1e-5)
+    return {"p0": first / first.sum(), "A": counts / counts.sum(axis=1, keepdims=True),
+            "means": means, "sds": np.sqrt(var)}
+
+
+def log_emission(x: np.ndarray, params: dict) -> np.ndarray:
+    """(n, T, K) Gaussian log-densities, in numpy: one allocation, then in place."""
+    sds = params["sds"]
+    out = x[..., None] - params["means"]
+    out *= 1 / sds
+    np.square(out, out=out)
+    out *= -0.5
+    out -= LOG_HALF_2PI + np.log(sds)
+    return out
+
+
+def stats_from_q(q: np.ndarray, x: np.ndarray) -> tuple:
+    q2 = q.reshape(-1, K)
+    xf = x.reshape(-1)
+    return q[:, 0].sum(axis=0), q2.sum(axis=0), xf @ q2, (xf * xf) @ q2
+
+
+# --- the paths: each maps parameters to (log-likelihood, statistics for mstep) -------------
+
+
+def numpy_estep(x, lengths, params):
+    from fabdsl.engine.forward_backward import forward_backward
+
+    counts = np.zeros((K, K))
+
+    def accumulate(t0, t1, xi):
+        counts[...] += xi.sum(axis=(0, 1))
+
+    A = params["A"][None, None]
+    q, log_z = forward_backward(log_emission(x, params), np.log(params["p0"]),
+                                lambda t0, t1: A, lengths, accumulate)
+    first, g0, g1, g2 = stats_from_q(q, x)
+    return log_z.sum(), (first, counts, g0, g1, g2)
+
+
+def indexed_estep(x, lengths, params):
+    from fabdsl.engine.fb_compiled import forward_backward_indexed
+
+    q, log_z, counts = forward_backward_indexed(log_emission(x, params), np.log(params["p0"]),
+                                                params["A"], None, lengths)
+    first, g0, g1, g2 = stats_from_q(q, x)
+    return log_z.sum(), (first, counts[0], g0, g1, g2)
+
+
+def fused_estep(x, lengths, params):
+    from fabdsl.engine.fb_compiled import gaussian_em_stats
+
+    ll, g0, g1, g2, counts, first = gaussian_em_stats(
+        x, lengths, np.log(params["p0"]), params["A"], params["means"], params["sds"])
+    return ll, (first, counts, g0, g1, g2)
+
+
+class HmmlearnPath:
+    """hmmlearn's E-step and M-step on the concatenated data, reset to `params` first."""
+
+    def __init__(self, implementation: str, x: np.ndarray, lengths: np.ndarray):
+        from hmmlearn import hmm
+
+        self.model = hmm.GaussianHMM(K, covariance_type="diag", init_params="",
+                                     params="stmc", implementation=implementation)
+        self.model.n_features = 1  # normally set by fit's _init, which we bypass
+        self.X = np.concatenate([x[i, :L] for i, L in enumerate(lengths)])[:, None]
+        self.lengths = lengths
+
+    def set(self, params):
+        m = self.model
+        m.startprob_ = params["p0"].copy()
+        m.transmat_ = params["A"].copy()
+        m.means_ = params["means"][:, None].copy()
+        m.covars_ = (params["sds"] ** 2)[:, None]
+
+    def estep(self, params):
+        self.set(params)
+        stats, ll = self.model._do_estep(self.X, self.lengths)
+        return ll, stats
+
+    def mstep(self, stats):
+        self.model._do_mstep(stats)
+        m = self.model
+        return {"p0": m.startprob_, "A": m.transmat_, "means": m.means_[:, 0],
+                "sds": np.sqrt(m.covars_[:, 0, 0])}
+
+
+def measure(estep: Callable, mstep_fn: Callable, params: dict, repeats: int,
+            budget: float) -> dict:
+    """Median seconds of E-step and E + M over repeats (fewer if over the time budget)."""
+    e_times, it_times = [], []
+    spent = 0.0
+    while len(e_times) < repeats and (not e_times or spent + e_times[-1] < budget):
+        t0 = time.perf_counter()
+        ll, stats = estep(params)
+        t1 = time.perf_counter()
+        new = mstep_fn(stats)
+        t2 = time.perf_counter()
+        e_times.append(t1 - t0)
+        it_times.append(t2 - t0)
+        spent += t2 - t0
+    return {"estep": float(np.median(e_times)), "iter": float(np.median(it_times)),
+            "runs": len(e_times), "ll": float(ll), "params": new}
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) both kernels; seconds taken."""
+    t0 = time.perf_counter()
+    x = simulate(3, 20, seed=1)
+    lengths = np.array([20, 5, 1])
+    fused_estep(x, lengths, preset())
+    indexed_estep(x, lengths, preset())
+    fused_estep(x[:1], lengths[:1], preset())  # the one-chunk (serial) entry points
+    indexed_estep(x[:1], lengths[:1], preset())
+    return time.perf_counter() - t0
+
+
+def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
+    x = simulate(n, T, seed=n + T)
+    lengths = np.full(n, T)
+    params = preset()
+    rows = []
+    for impl in ("scaling", "log"):
+        path = HmmlearnPath(impl, x, lengths)
+        r = measure(path.estep, path.mstep, params, repeats, budget)
+        rows.append({"path": f"hmmlearn {impl}", **r})
+    ours = [("fabdsl numpy FB", numpy_estep), ("fabdsl numba indexed", indexed_estep),
+            ("fabdsl numba fused", fused_estep)]
+    for name, fn in ours:
+        r = measure(lambda p, fn=fn: fn(x, lengths, p), lambda s: mstep(*s), params,
+                    repeats, budget)
+        rows.append({"path": name, **r})
+    return rows
+
+
+def print_case(n: int, T: int, rows: list[dict]) -> bool:
+    ref = rows[0]
+    print(f"\n{n} x {T} (K = {K}, 1-D, {n * T} steps)")
+    head = (f"{'path':<22} {'E-step s':>9} {'EM iter s':>10} {'E / hl-sc':>9} "
+            f"{'iter / hl-sc':>12} {'ns/step':>8} {'runs':>4} {'loglik rel diff':>15} "
+            f"{'params diff':>11}")
+    print(head)
+    print("-" * len(head))
+    ok = True
+    for r in rows:
+        rel = abs(r["ll"] - ref["ll"]) / abs(ref["ll"])
+        pdiff = max(float(np.max(np.abs(r["params"][k] - ref["params"][k])))
+                    for k in ("p0", "A", "means", "sds"))
+        ok &= rel <= 1e-8
+        print(f"{r['path']:<22} {r['estep']:9.4f} {r['iter']:10.4f} "
+              f"{r['estep'] / ref['estep']:9.3f} {r['iter'] / ref['iter']:12.3f} "
+              f"{1e9 * r['iter'] / (n * T):8.0f} {r['runs']:4d} {rel:15.1e} {pdiff:11.1e}")
+    print(f"log-likelihood {ref['ll']:.10g}; all paths within 1e-8 relative: "
+          f"{'yes' if ok else 'NO'}")
+    return ok
+
+
+# --- peak memory, in a fresh process ------------------------------------------------------
+
+
+def _rss_mib(field: str) -> float:
+    """VmRSS / VmHWM from /proc (Linux), else the peak from getrusage."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _reset_peak() -> bool:
+    """Reset VmHWM to the current RSS (Linux >= 4.0), so the peak is the E-step's alone."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def memory_child(steps: int) -> None:
+    warm_up()
+    x = simulate(1, steps, seed=steps)
+    lengths = np.array([steps])
+    params = preset()
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        fused_estep(x, lengths, params)
+        times.append(time.perf_counter() - t0)
+    seconds = float(np.median(times))
+    reset = _reset_peak()
+    before = _rss_mib("VmRSS")
+    tracemalloc.start()
+    fused_estep(x, lengths, params)
+    _, traced = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    peak = _rss_mib("VmHWM")
+    print(json.dumps({"steps": steps, "seconds": seconds, "rss_before_mib": before,
+                      "peak_rss_mib": peak, "peak_reset": reset,
+                      "traced_peak_mib": traced / 2**20, "x_mib": x.nbytes / 2**20}))
+
+
+def run_memory(steps: int) -> None:
+    out = subprocess.run([sys.executable, __file__, "--memory-child", str(steps)],
+                         capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"{r['steps']:>10} {r['seconds']:9.3f} {1e9 * r['seconds'] / r['steps']:8.0f} "
+          f"{r['x_mib']:8.0f} {r['traced_peak_mib']:16.0f} {r['rss_before_mib']:11.0f} "
+          f"{r['peak_rss_mib']:9.0f}" + ("" if r["peak_reset"] else "  (peak since start)"))
+
+
+def limit_blas(threads: int) -> str:
+    """Limit BLAS to `threads` threads for the rest of the process; what was done."""
+    if threads <= 0:
+        return "library default"
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return "library default (threadpoolctl not installed)"
+    global _BLAS_LIMIT
+    _BLAS_LIMIT = threadpool_limits(threads, user_api="blas")  # kept: the limit lasts
+    return str(threads)
+
+
+def machine() -> str:
+    import hmmlearn
+    import numba
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    return (f"{datetime.date.today()}, {cpu}, {os.cpu_count()} cores, numba threads "
+            f"{numba.get_num_threads()}, Python {platform.python_version()}, numpy "
+            f"{np.__version__}, numba {numba.__version__}, hmmlearn {hmmlearn.__version__}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="long case 1 x 100 000 and no 10^7 memory run")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--budget", type=float, default=40.0,
+                        help="stop repeating a path once it has taken this many seconds")
+    parser.add_argument("--blas-threads", type=int, default=1,
+                        help="BLAS threads for every path (0: leave the library default)")
+    parser.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    blas = limit_blas(args.blas_threads)
+    if args.memory_child is not None:
+        memory_child(args.memory_child)
+        return
+    from fabdsl.engine import fb_compiled
+
+    if not fb_compiled.available():
+        sys.exit("numba is not installed: pip install numba")
+    print(machine() + f", BLAS threads: {blas}")
+    print(f"numba warm-up (compile or cache load): {warm_up():.2f} s")
+    long_T = 100_000 if args.quick else 1_000_000
+    ok = True
+    for n, T in ((400, 30), (1, long_T)):
+        ok &= print_case(n, T, run_case(n, T, args.repeats, args.budget))
+    print("\nfused E-step, one sequence, fresh process: seconds, ns per step, data x, numpy "
+          "allocations during the E-step (tracemalloc), RSS before and peak RSS during it (MiB)")
+    print(f"{'steps':>10} {'E-step s':>9} {'ns/step':>8} {'x MiB':>8} {'tracemalloc MiB':>16} "
+          f"{'RSS before':>11} {'peak RSS':>9}")
+    for steps in (10**6,) if args.quick else (10**6, 10**7):
+        run_memory(steps)
+    if not ok:
+        sys.exit("log-likelihoods disagree")
+
+
+if __name__ == "__main__":
+    main()

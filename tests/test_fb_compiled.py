@@ -1,0 +1,192 @@
+"""The compiled (numba) forward-backward kernels against the numpy version and brute force."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+pytest.importorskip("numba")
+
+from fabdsl.engine import fb_compiled  # noqa: E402
+from fabdsl.engine.fb_compiled import (  # noqa: E402
+    forward_backward_indexed,
+    gaussian_em_stats,
+)
+from fabdsl.engine.forward_backward import forward_backward  # noqa: E402
+
+
+@pytest.fixture(params=["serial", "threads"])
+def mode(request, monkeypatch):
+    """Run on the calling thread, or force the threaded modes however small the problem:
+    chunks of sequences when there are at least as many sequences as threads, else each
+    sequence split between a forward and a backward thread."""
+    if request.param == "threads":
+        import numba
+
+        if numba.get_num_threads() < 2:
+            pytest.skip("one numba thread")
+        monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+    return request.param
+
+
+def _stochastic(rng, shape):
+    m = rng.gamma(0.7, size=shape) + 1e-3
+    return m / m.sum(axis=-1, keepdims=True)
+
+
+def _numpy_fb(log_e, log_p0, A, index, lengths):
+    """The numpy forward-backward with callables built from the stack A and the index."""
+    n, T, K = log_e.shape
+    M = A.shape[0]
+    counts = np.zeros((M, K, K))
+
+    def transition(t0, t1):
+        if M == 1:
+            return A[0][None, None]
+        return A[index[:, t0:t1]]
+
+    def accumulate(t0, t1, xi):
+        if M == 1:
+            counts[0] += xi.sum(axis=(0, 1))
+            return
+        onehot = index[:, t0:t1, None] == np.arange(M)
+        counts[...] += np.einsum("nla,nlij->aij", onehot, xi)
+
+    q, log_z = forward_backward(log_e, log_p0, transition, lengths, accumulate)
+    return q, log_z, counts
+
+
+def _problem(rng, n, T, K, M, lengths, scale=3.0):
+    log_e = scale * rng.normal(size=(n, T, K))
+    log_p0 = np.log(_stochastic(rng, K))
+    A = _stochastic(rng, (M, K, K))
+    index = rng.integers(0, M, size=(n, T))
+    return log_e, log_p0, A, index, np.asarray(lengths)
+
+
+def test_available():
+    assert fb_compiled.available()
+
+
+@pytest.mark.parametrize("K", [1, 2, 3, 4])
+@pytest.mark.parametrize("M", [1, 3])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_indexed_equals_numpy(K, M, seed, mode):
+    rng = np.random.default_rng(100 * K + 10 * M + seed)
+    lengths = [7, 1, 4, 7, 2]
+    log_e, log_p0, A, index, lengths = _problem(rng, 5, 7, K, M, lengths)
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    q_ref, log_z_ref, counts_ref = _numpy_fb(log_e, log_p0, A, index, lengths)
+    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(log_z, log_z_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(counts, counts_ref, rtol=0, atol=1e-10)
+    assert np.all(q[1, 1:] == 0) and np.all(q[4, 2:] == 0)
+
+
+@pytest.mark.parametrize("M", [1, 2])
+@pytest.mark.parametrize("lengths", [[1300, 257, 1, 512, 513], [1300], [1], [2], [3]])
+def test_indexed_across_block_boundaries(M, lengths, mode):
+    """Lengths past the exp block (256) and the flush interval (512), -inf emissions; one
+    sequence (split between two threads in "threads" mode) of various lengths."""
+    rng = np.random.default_rng(7 + M)
+    T = max(lengths)
+    log_e, log_p0, A, index, lengths = _problem(rng, len(lengths), T, 3, M, lengths,
+                                                scale=20.0)
+    log_e[0, 100:400:3, 1] = -np.inf  # state 1 impossible on those steps (if any)
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    q_ref, log_z_ref, counts_ref = _numpy_fb(log_e, log_p0, A, index, lengths)
+    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(log_z, log_z_ref, rtol=1e-12)
+    np.testing.assert_allclose(counts, counts_ref, rtol=1e-10, atol=1e-10)
+    assert np.all(q[0, 100:400:3, 1] == 0)
+
+
+def test_indexed_against_brute_force(mode):
+    rng = np.random.default_rng(3)
+    T, K, M = 4, 2, 2
+    log_e, log_p0, A, index, lengths = _problem(rng, 3, T, K, M, [4, 3, 1])
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    counts_ref = np.zeros((M, K, K))
+    for i, L in enumerate(lengths):
+        paths = list(itertools.product(range(K), repeat=int(L)))
+        logp = np.array([
+            log_p0[p[0]] + sum(log_e[i, t, p[t]] for t in range(L))
+            + sum(np.log(A[index[i, t], p[t - 1], p[t]]) for t in range(1, L))
+            for p in paths
+        ])
+        assert log_z[i] == pytest.approx(logsumexp(logp), rel=1e-12)
+        prob = np.exp(logp - logsumexp(logp))
+        q_ref = np.zeros((T, K))
+        for w, p in zip(prob, paths, strict=True):
+            for t in range(L):
+                q_ref[t, p[t]] += w
+            for t in range(1, L):
+                counts_ref[index[i, t], p[t - 1], p[t]] += w
+        np.testing.assert_allclose(q[i], q_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(counts, counts_ref, rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def long_problem():
+    """T = 200 000, K = 3, with the numpy version's results (computed once: ~3 s)."""
+    rng = np.random.default_rng(11)
+    T, K = 200_000, 3
+    log_e, log_p0, A, _, lengths = _problem(rng, 1, T, K, 1, [T])
+    _, log_z_ref, counts_ref = _numpy_fb(log_e, log_p0, A, None, lengths)
+    return log_e, log_p0, A, lengths, log_z_ref, counts_ref
+
+
+def test_long_sequence_log_z(long_problem, mode):
+    log_e, log_p0, A, lengths, log_z_ref, counts_ref = long_problem
+    T = lengths[0]
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A[0], None, lengths)
+    assert np.isfinite(log_z[0])
+    assert log_z[0] == pytest.approx(log_z_ref[0], rel=1e-9)
+    np.testing.assert_allclose(counts, counts_ref, rtol=1e-9)
+    assert counts.sum() == pytest.approx(T - 1, rel=1e-12)
+    np.testing.assert_allclose(q.sum(axis=-1), 1.0, rtol=1e-12)
+
+
+def test_pair_counts_off_and_bad_index():
+    rng = np.random.default_rng(5)
+    log_e, log_p0, A, index, lengths = _problem(rng, 2, 5, 3, 2, [5, 3])
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A, index, lengths,
+                                                pair_counts=False)
+    assert counts is None
+    q_ref, log_z_ref, _ = _numpy_fb(log_e, log_p0, A, index, lengths)
+    np.testing.assert_allclose(q, q_ref, atol=1e-12)
+    index[1, 4] = 7  # beyond sequence 1's length: ignored
+    forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    index[0, 2] = 2
+    with pytest.raises(ValueError, match="index values"):
+        forward_backward_indexed(log_e, log_p0, A, index, lengths)
+
+
+def _gaussian_reference(x, lengths, log_p0, A, means, sds):
+    log_e = (-0.5 * np.log(2 * np.pi) - np.log(sds)
+             - 0.5 * ((x[..., None] - means) / sds) ** 2)
+    q, log_z, counts = _numpy_fb(log_e, log_p0, A[None], None, lengths)
+    return (log_z.sum(), q.sum(axis=(0, 1)), np.einsum("ntk,nt->k", q, x),
+            np.einsum("ntk,nt->k", q, x**2), counts[0], q[:, 0].sum(axis=0))
+
+
+@pytest.mark.parametrize("lengths", [[30, 1, 12, 30, 5, 17], [1100], [700, 257, 1], [1], [2]])
+def test_gaussian_stats_equal_numpy(lengths, mode):
+    rng = np.random.default_rng(len(lengths))
+    K, n, T = 3, len(lengths), max(lengths)
+    means = np.array([-2.0, 0.5, 3.0])
+    sds = np.array([0.5, 1.0, 0.7])
+    A = _stochastic(rng, (K, K))
+    log_p0 = np.log(_stochastic(rng, K))
+    x = rng.normal(size=(n, T)) * 2.5
+    x[:, T // 2] = 40.0  # an outlier: every state's density underflows without the shift
+    mask = np.arange(T)[None, :] < np.asarray(lengths)[:, None]
+    x = np.where(mask, x, 0.0)
+    ours = gaussian_em_stats(x, lengths, log_p0, A, means, sds)
+    ref = _gaussian_reference(x, np.asarray(lengths), log_p0, A, means, sds)
+    assert ours[0] == pytest.approx(ref[0], rel=1e-9)
+    for got, want in zip(ours[1:], ref[1:], strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
