@@ -9,7 +9,13 @@ For each path, the median over repeats of the seconds per E-step and per EM iter
   ``fit`` loop, timed per iteration;
 - fabdsl numpy FB: numpy emission matrix + fabdsl.engine.forward_backward + numpy statistics;
 - fabdsl numba indexed: numpy emission matrix + fb_compiled.forward_backward_indexed;
-- fabdsl numba fused: fb_compiled.gaussian_em_stats (emissions and statistics in the kernel).
+- fabdsl numba fused: fb_compiled.gaussian_em_stats (emissions and statistics in the kernel);
+- fabdsl engine: what `fd.fit` runs, on the declaration of `models/gaussian_hmm.py` with
+  K = 8 (criterion ml): `Engine.estep` for the E-step, and one `Engine.iterate` (E-step,
+  the compiled families' M-steps and the exact criterion) for the iteration, with the
+  compiled forward-backward kernel and the numpy emissions the compiler generated.
+  The fused path is a hand-written kernel for this one family; the engine path is what
+  a user's model gets.
 
 Every path's log-likelihood at the preset parameters is checked against hmmlearn's (scaling)
 to 1e-8 relative, and the parameters after one iteration are compared. Then the peak memory
@@ -206,7 +212,46 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
         r = measure(lambda p, fn=fn: fn(x, lengths, p), lambda s: mstep(*s), params,
                     repeats, budget)
         rows.append({"path": name, **r})
+    rows.append(engine_row(x, lengths, params, repeats, budget))
     return rows
+
+
+def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
+               budget: float) -> dict:
+    """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters."""
+    import fabdsl as fd
+    from fabdsl.engine.fabps import Engine, FitOptions, PathState
+
+    m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
+    o = m.observation(fd.Real())
+    m.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
+    m.transition(fd.Tabular())
+    m.initial(fd.Learned())
+    model = fd.load_model(m)
+    engine = Engine(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
+                    FitOptions(criterion="ml", kernel="compiled"))
+    states = np.arange(K)
+    start = {"emissions": [{"loc": params["means"][:, None], "scale": params["sds"][:, None]}],
+             "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
+    q0 = np.zeros(x.shape + (K,))
+    w = engine.weights(states, q0)
+    e_times, it_times, spent = [], [], 0.0
+    while len(e_times) < repeats and (not e_times or spent + it_times[-1] < budget):
+        t0 = time.perf_counter()
+        logs = engine.estep_logs(states, start)
+        *_, log_z = engine.estep(states, start, logs, w, q0, penalise=False)
+        t1 = time.perf_counter()
+        after = engine.iterate(PathState(states, start, q0), 1)
+        t2 = time.perf_counter()
+        e_times.append(t1 - t0)
+        it_times.append(t2 - t1)
+        spent += t2 - t0
+    p = after.params
+    new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],
+           "means": p["emissions"][0]["loc"][:, 0], "sds": p["emissions"][0]["scale"][:, 0]}
+    return {"path": "fabdsl engine", "estep": float(np.median(e_times)),
+            "iter": float(np.median(it_times)), "runs": len(e_times), "ll": float(log_z),
+            "params": new}
 
 
 def print_case(n: int, T: int, rows: list[dict]) -> bool:
