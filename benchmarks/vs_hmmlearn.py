@@ -239,7 +239,8 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     while len(e_times) < repeats and (not e_times or spent + it_times[-1] < budget):
         t0 = time.perf_counter()
         logs = engine.estep_logs(states, start)
-        *_, log_z = engine.estep(states, start, logs, w, q0, penalise=False)
+        log_z = engine.estep(states, start, logs, w, q0, penalise=False)[3]
+        del logs  # the E-step's arrays are not the iteration's
         t1 = time.perf_counter()
         after = engine.iterate(PathState(states, start, q0), 1)
         t2 = time.perf_counter()

@@ -11,6 +11,8 @@ from ..engine.problem import Emission
 if TYPE_CHECKING:
     from .family import CompiledFamily
 
+CHUNK = 2**16  # rows of data per vectorised log-density evaluation
+
 
 class FamilyEmission(Emission):
     """One plain family's term of the per-step emission, on its data column."""
@@ -25,6 +27,8 @@ class FamilyEmission(Emission):
         spread = np.where(spread > 0, spread, 1.0)
         self.floor = 1e-3 * spread
         self._fixed_cache = (None, None)
+        self._rows = np.flatnonzero(self.observed)  # flat (n * T) positions of self.x
+        self._all = bool(self.observed.all())
 
     def n_free(self) -> int:
         return int(self.fam.count)
@@ -36,14 +40,21 @@ class FamilyEmission(Emission):
             return self._fixed_cache[1]  # a known density changes only with the state set
         n, T = self.observed.shape
         out = np.zeros((n, T, len(values)))
-        out[self.observed] = self.fam.log_density(self.x, values, params)
+        rows = out.reshape(n * T, len(values))
+        for i in range(0, len(self.x), CHUNK):  # bounded temporaries on long data
+            block = self.fam.log_density(self.x[i : i + CHUNK], values, params)
+            if self._all:
+                rows[i : i + CHUNK] = block
+            else:
+                rows[self._rows[i : i + CHUNK]] = block
         if not self.fam.free:
             self._fixed_cache = (key, out)
         return out
 
     def mstep(self, weights, values, previous, penalise: bool = True,
               shrink: float = 0.0) -> dict:
-        w = weights[self.observed]
+        # every step observed (the usual case): a view, not an (N, K) copy
+        w = weights.reshape(-1, weights.shape[-1]) if self._all else weights[self.observed]
         if previous is None:
             previous = self.fam.initial_params(self.x, w, self.floor)
         return self.fam.fit(self.x, w, values, previous, self.floor)

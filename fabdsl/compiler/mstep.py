@@ -87,8 +87,15 @@ class ClosedFormMStep:
             c = np.where(total > 0, (weights.T @ x) / np.where(total > 0, total, 1.0), 0.0)
         return c
 
-    def statistics(self, x, weights, values, centres=None):
-        """S_m = sum_n weights[n, k] h_m(x_n - c_k, v_k), each (K, width)."""
+    def statistics(self, x, weights, values, centres=None, chunk: int = 2**16):
+        """S_m = sum_n weights[n, k] h_m(x_n - c_k, v_k), each (K, width).
+
+        Summed over blocks of `chunk` rows: the (rows, K, width) temporaries of h stay
+        bounded on long data."""
+        if len(x) > chunk:
+            parts = [self.statistics(x[i : i + chunk], weights[i : i + chunk], values, centres,
+                                     chunk) for i in range(0, len(x), chunk)]
+            return [np.sum(ps, axis=0) for ps in zip(*parts, strict=True)]
         N, K = weights.shape
         width = x.shape[1]
         out = []

@@ -197,10 +197,16 @@ class Engine:
                                      previous["emissions"], strict=True)]
 
     def combine(self, logs, w) -> np.ndarray:
-        """log p*(o, a | k) per step: the policy term carries the weight as exponent."""
+        """log p*(o, a | k) per step: the policy term carries the weight as exponent.
+
+        A lone unweighted term is returned as it is (callers never write into it): on
+        long data every (n, T, K) array not made is memory not held."""
+        parts = [(lg, e.weighted) for e, lg in zip(self.p.emissions, logs, strict=True)]
+        if len(parts) == 1 and not parts[0][1]:
+            return parts[0][0]
         total = np.zeros_like(logs[0])
-        for e, lg in zip(self.p.emissions, logs, strict=True):
-            total += lg * w[..., None] if e.weighted else lg
+        for lg, weighted in parts:
+            total += lg * w[..., None] if weighted else lg
         return total
 
     def estep(self, states, params, logs, w, q_prev, penalise=True):
@@ -210,7 +216,7 @@ class Engine:
         log_star = self.combine(logs, w)
         terms = self.penalty_terms(K, w, params) if penalise else []
         log_delta = fab_log_factor(terms, q_prev) if terms else 0.0
-        log_e = log_star + log_delta
+        log_e = log_star + log_delta if terms else log_star
         trans, tp = self.p.transition, params["transition"]
         stats = trans.new_stats(K)
         log_p0 = self.p.initial.log_probs(params["initial"])
@@ -224,7 +230,7 @@ class Engine:
                 log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1),
                 self.p.lengths, lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
             )
-        expected = (np.sum(q * log_e) + np.sum(q[:, 0] * log_p0)
+        expected = (_dot(q, log_e) + np.sum(q[:, 0] * log_p0)
                     + trans.expected_loglik(stats, tp))
         entropy = float(np.sum(log_z) - expected)
         return q, stats, entropy, float(np.sum(log_z))
@@ -250,7 +256,7 @@ class Engine:
     def expected_log_star(self, q, logs, w, trans_stats, params) -> float:
         """E_q[log p*] at `params`, from the posterior and the transition statistics."""
         log_p0 = self.p.initial.log_probs(params["initial"])
-        return float(np.sum(q * self.combine(logs, w)) + np.sum(q[:, 0] * log_p0)
+        return float(_dot(q, self.combine(logs, w)) + np.sum(q[:, 0] * log_p0)
                      + self.p.transition.expected_loglik(trans_stats, params["transition"]))
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
@@ -355,6 +361,11 @@ class Engine:
         ones = self.mask.astype(float)
         *_, log_z = self.estep(state.states, state.params, logs, ones, state.q, penalise=False)
         return log_z
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """sum(a * b) without the (n, T, K) product."""
+    return float(np.vdot(np.ascontiguousarray(a).ravel(), np.ascontiguousarray(b).ravel()))
 
 
 def renormalise(q: np.ndarray, mask: np.ndarray) -> np.ndarray:
