@@ -108,6 +108,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the evaluation (.json)")
     p.set_defaults(run=run_evaluate)
 
+    p = sub.add_parser("plot", help="draw a result's criterion trace and policies (PNG files; "
+                                    "needs matplotlib: pip install 'fabdsl[plot]')")
+    p.add_argument("result", metavar="RESULT", help="result file (.json) of fabdsl fit")
+    p.add_argument("--truth", metavar="TRUTH",
+                   help="truth file whose policies are drawn beside the fitted ones")
+    p.add_argument("--out", default=".", metavar="DIR",
+                   help="folder for trace.png and policies.png (default: the current one)")
+    p.add_argument("--data", metavar="DATA",
+                   help="also draw one sequence of this data file with its filtered belief "
+                        "(sequence.png); needs --model")
+    p.add_argument("--model", metavar="MODEL", help="model file RESULT was fitted with")
+    p.add_argument("--sequence", type=int, default=0, metavar="I",
+                   help="with --data: the sequence to draw (default 0)")
+    p.set_defaults(run=run_plot)
+
     p = sub.add_parser("check", help="compile a model and print what was derived")
     p.add_argument("model", metavar="MODEL")
     p.set_defaults(run=run_check)
@@ -230,6 +245,35 @@ def run_simulate(args) -> int:
     np.savez(buf, **arrays)
     write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="data file")
     print(f"wrote {args.n} sequences of {args.T} steps to {args.out}")
+    return 0
+
+
+def run_plot(args) -> int:
+    from . import plot  # matplotlib only when plotting
+
+    result = api.read_result(args.result)
+    truth = api.read_result(args.truth, what="truth file") if args.truth else None
+    out = Path(args.out)
+    if not out.is_dir():
+        raise FabdslError(f"--out {out}: no such folder")
+    if (args.data is None) != (args.model is None):
+        raise FabdslError("--data and --model go together: the sequence plot needs the model "
+                          "the result was fitted with")
+    plot._matplotlib()  # the install hint before any work
+    figures = []
+    fig, ax = plot.new_figure()
+    plot.plot_trace(result, ax=ax)
+    figures.append((fig, out / "trace.png"))
+    fig, ax = plot.new_figure()
+    plot.plot_policies(result, truth, ax=ax)
+    figures.append((fig, out / "policies.png"))
+    if args.data is not None:
+        fig = plot.plot_sequence(result, args.data, i=args.sequence,
+                                 model=api.load_model(args.model))
+        figures.append((fig, out / "sequence.png"))
+    for fig, path in figures:
+        plot.save_figure(fig, path)
+        print(f"wrote {path}")
     return 0
 
 

@@ -22,8 +22,15 @@ def write_atomic(path: str | Path, write: Callable, what: str = "output file") -
                                          suffix=".tmp", delete=False) as fh:
             tmp = fh.name
             write(fh)
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would: mkstemp makes it 0600
         os.replace(tmp, path)
     except OSError as exc:
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
         raise FabdslError(f"{what} {path} cannot be written: {exc.strerror or exc}") from None
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

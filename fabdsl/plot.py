@@ -1,0 +1,298 @@
+"""Figures of a fit, after the paper's: the criterion trace (Fig. 1), the policy density of
+each state against the truth (Fig. 2) and one sequence with its filtered belief (Fig. 3).
+
+matplotlib is an optional extra (``pip install 'fabdsl[plot]'``): it is imported inside the
+functions, so ``import fabdsl`` never needs it. Figures made here are drawn on the Agg
+canvas directly (`matplotlib.figure.Figure` with `FigureCanvasAgg`), not through pyplot,
+so plotting neither needs a display nor changes the backend of a user's own session.
+Given an ``ax``, the functions draw on it and leave its figure alone.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FabdslError
+from .io.atomic import write_atomic
+from .result import FitResult, read_result
+
+__all__ = ["new_figure", "plot_policies", "plot_sequence", "plot_trace", "save_figure"]
+
+_MISSING = "plotting needs matplotlib: pip install 'fabdsl[plot]'"
+
+
+def _matplotlib():
+    """The matplotlib module, or the FabdslError that says how to install it."""
+    try:
+        import matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+        from matplotlib.figure import Figure  # noqa: F401
+    except ImportError:
+        raise FabdslError(_MISSING) from None
+    return matplotlib
+
+
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.0), **kwargs):
+    """A figure on the Agg canvas and its axes, as ``plt.subplots`` would return them."""
+    _matplotlib()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, **kwargs)
+    return fig, axes
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> None:
+    """Write `fig` as a PNG atomically: rendered in memory, then a temporary file renamed."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    write_atomic(path, lambda fh: fh.write(buf.getvalue()), what="figure")
+
+
+def _as_dict(result) -> dict:
+    """The result file's content from a FitResult, a dict or the path of a result file."""
+    if isinstance(result, FitResult):
+        return result.to_dict()
+    if isinstance(result, dict):
+        return result
+    if isinstance(result, (str, Path)):
+        return read_result(result)
+    raise FabdslError(f"expected a FitResult, a result dict or a result file path, got "
+                      f"{type(result).__name__}")
+
+
+def _axes(ax, **fig_kwargs):
+    if ax is not None:
+        return ax
+    return new_figure(**fig_kwargs)[1]
+
+
+# ---- Fig. 1: the criterion and K over the iterations -----------------------------------------
+
+def plot_trace(result, ax=None):
+    """The criterion (left axis) and K (right axis) over the kept path's iterations.
+
+    Accepted moves are marked where their run starts on the path: the first iteration whose
+    ``stage`` is the move's label (``events`` do not carry an iteration number).
+
+    Parameters
+    ----------
+    result
+        A `FitResult`, a result dict (`FitResult.to_dict`, `fd.read_result`) or the path of
+        a result file.
+    ax
+        A matplotlib Axes to draw on; default a new figure.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+        The criterion's axes; the K axes is its twin (``ax.right_ax``).
+    """
+    d = _as_dict(result)
+    history = d.get("history") or []
+    if not history:
+        raise FabdslError("plot_trace: the result has no iteration history")
+    ax = _axes(ax)
+    x = np.arange(1, len(history) + 1)
+    crit = np.array([np.nan if h.get("wfic") is None else h["wfic"] for h in history])
+    K = np.array([h["n_states"] for h in history])
+    name = d.get("criterion", "wfic")
+    name = {"wfic": "wFIC", "fic": "FIC", "ml": "log-likelihood"}.get(name, name)
+    ax.plot(x, crit, color="C0", lw=1.5, label=name)
+    ax.set_xlabel("iteration (kept path)")
+    ax.set_ylabel(name, color="C0")
+    right = ax.twinx()
+    right.step(x, K, where="post", color="C1", lw=1.2, label="K")
+    right.set_ylabel("K (number of states)", color="C1")
+    right.set_ylim(0, max(K.max(), 1) + 1)
+    right.yaxis.get_major_locator().set_params(integer=True)
+    ax.right_ax = right
+    stages = [h.get("stage") for h in history]
+    for e in d.get("events") or []:
+        if e.get("event") != "move" or e.get("move") not in stages:
+            continue
+        i = stages.index(e["move"])
+        ax.axvline(x[i], color="0.5", ls=":", lw=1)
+        ax.plot(x[i], crit[i], "v", color="C3", ms=7)
+        ax.annotate(e["move"], (x[i], crit[i]), textcoords="offset points", xytext=(3, 6),
+                    fontsize=7, rotation=90, va="bottom")
+    ax.set_title(f"{name} and K over the iterations (selected K = {d.get('n_states')})")
+    return ax
+
+
+# ---- Fig. 2: the policy density of each state ------------------------------------------------
+
+def _component_pdf(x: np.ndarray, comp: dict, family: str) -> np.ndarray:
+    loc, scale = float(comp["loc"]), float(comp["scale"])
+    if family == "laplace":
+        return np.exp(-np.abs(x - loc) / scale) / (2 * scale)
+    return np.exp(-0.5 * ((x - loc) / scale) ** 2) / (scale * np.sqrt(2 * np.pi))
+
+
+def _policy_pdf(x: np.ndarray, policy: dict, family: str) -> np.ndarray | None:
+    """Density of a state's policy entry on `x`; None for a layout without loc and scale."""
+    if "components" in policy:
+        comps, weights = policy["components"], policy.get("weights")
+        weights = weights if weights is not None else [1 / len(comps)] * len(comps)
+        if not all("loc" in c and "scale" in c for c in comps):
+            return None
+        return sum(w * _component_pdf(x, c, family) for w, c in zip(weights, comps, strict=True))
+    if "loc" in policy and "scale" in policy:
+        return _component_pdf(x, policy, family)
+    return None
+
+
+def _policy_family(result) -> str:
+    """'laplace' when a FitResult's policy (or its mixture's component) is Laplace; result
+    dicts do not name the family, so they are read as Normal."""
+    model = getattr(result, "model", None)
+    fam = getattr(model, "policy", None)
+    decl = getattr(getattr(fam, "component", None), "family", None) or getattr(fam, "family",
+                                                                                None)
+    return "laplace" if type(decl).__name__ == "Laplace" else "normal"
+
+
+def _components(policy: dict) -> int:
+    return len(policy["components"]) if "components" in policy else 1
+
+
+def plot_policies(result, truth=None, ax=None, family: str | None = None):
+    """The estimated policy density of each state, against the truth's if given (Fig. 2).
+
+    Normal (and Laplace) policies are drawn from ``loc``/``scale``; mixtures from
+    ``weights`` and ``components`` (the layout of docs/file-formats.md). States are matched
+    to the truth's by their value and share its colour; the truth is dashed.
+
+    Parameters
+    ----------
+    result
+        A `FitResult`, a result dict or the path of a result file.
+    truth
+        Optional truth (or second result): a dict or the path of a truth file.
+    ax
+        A matplotlib Axes to draw on; default a new figure.
+    family
+        ``"normal"`` or ``"laplace"``: the density of ``loc``/``scale`` entries. Default:
+        the FitResult's policy family, Normal for dicts and files.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
+    family = (family or _policy_family(result)).lower()
+    if family not in ("normal", "laplace"):
+        raise FabdslError(f"plot_policies: family {family!r}: expected 'normal' or 'laplace'")
+    d = _as_dict(result)
+    t = None if truth is None else (read_result(truth, what="truth file")
+                                    if isinstance(truth, (str, Path)) else truth)
+    rows = [(s, "fitted") for s in d["states"]]
+    rows += [] if t is None else [(s, "true") for s in t["states"]]
+    spans = []
+    for s, _ in rows:
+        p = s.get("policy") or {}
+        for c in p.get("components", [p]):
+            if "loc" in c and "scale" in c:
+                spans.append((float(c["loc"]) - 4 * float(c["scale"]),
+                              float(c["loc"]) + 4 * float(c["scale"])))
+    if not spans:
+        raise FabdslError("plot_policies: no state has a policy with loc and scale to draw")
+    x = np.linspace(min(a for a, _ in spans), max(b for _, b in spans), 400)
+    ax = _axes(ax)
+    values = sorted({float(s["value"]) for s, _ in rows})
+    colour = {v: f"C{i % 10}" for i, v in enumerate(values)}
+    for s, kind in rows:
+        pdf = _policy_pdf(x, s.get("policy") or {}, family)
+        if pdf is None:
+            continue
+        v = float(s["value"])
+        J = _components(s["policy"])
+        label = f"state {v:g} {kind}" + (f" (J={J})" if "components" in s["policy"] else "")
+        ax.plot(x, pdf, color=colour[v], lw=1.8 if kind == "fitted" else 1.2,
+                ls="-" if kind == "fitted" else "--", label=label)
+    ax.set_xlabel("action a")
+    ax.set_ylabel("policy density π_k(a)")
+    ax.set_title(f"policy of each state (K = {len(d['states'])}"
+                 + ("" if t is None else f"; true K = {len(t['states'])}") + ")")
+    ax.legend(fontsize=7)
+    return ax
+
+
+# ---- Fig. 3: one sequence and its filtered belief --------------------------------------------
+
+def plot_sequence(result, data, i: int = 0, model=None, title: str | None = None):
+    """One sequence's observations and actions, and the filtered belief over the states.
+
+    The belief is the agent's filter b_t (`fd.AgentBatch.beliefs`): the observations up to
+    t and the actions up to t - 1. True states, when the data carry them (simulated data),
+    are drawn over it.
+
+    Parameters
+    ----------
+    result
+        A `FitResult`; or a result dict or path, then with `model`.
+    data
+        A data file path, a dict of arrays (e.g. `fd.simulate`'s) or a `Dataset`.
+    i
+        The sequence to draw.
+    model
+        The model the result was fitted with, when `result` is not a `FitResult`.
+    title
+        Figure title (default names the model and the sequence).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Two panels: observations and actions over t, and the belief (states × t).
+    """
+    _matplotlib()
+    from .agent import AgentBatch
+    from .api import load_data, load_model
+
+    if isinstance(result, FitResult):
+        batch = AgentBatch(result)
+    else:
+        if model is None:
+            raise FabdslError("plot_sequence: a result dict or file needs model=...")
+        batch = AgentBatch(load_model(model), _as_dict(result))
+    ds = load_data(data, batch.model)
+    if not 0 <= i < ds.n_sequences:
+        raise FabdslError(f"plot_sequence: sequence {i} out of range (0 to "
+                          f"{ds.n_sequences - 1})")
+    if ds.actions is None:
+        raise FabdslError("plot_sequence: the data have no actions")
+    L = int(ds.lengths[i])
+    obs, act = ds.observations[i:i + 1, :L], ds.actions[i:i + 1, :L]
+    belief = batch.beliefs(obs, act)[0]
+    t = np.arange(L)
+    fig, (top, bottom) = new_figure(2, 1, figsize=(7.0, 5.0), sharex=True)
+    for j in range(obs.shape[2]):
+        top.plot(t, obs[0, :, j], ".-", color="C0", lw=0.8, ms=3,
+                 label="observation" if j == 0 else None)
+    for j in range(act.shape[2]):
+        top.plot(t, act[0, :, j], ".-", color="C2", lw=0.8, ms=3,
+                 label="action" if j == 0 else None)
+    top.set_ylabel("value")
+    top.legend(fontsize=7, loc="upper right")
+    values = batch.values
+    order = np.argsort(values)
+    bottom.imshow(belief[:, order].T, aspect="auto", origin="lower", cmap="Greys",
+                  vmin=0, vmax=1, interpolation="nearest",
+                  extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
+    bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
+    bottom.plot(t, np.argmax(belief[:, order], axis=1), color="C3", lw=1, label="argmax b_t")
+    if ds.states is not None:
+        # true states are positions in the truth's list; draw them by value on the
+        # fitted states' rows (nearest fitted value)
+        true_vals = batch.model.values[np.asarray(ds.states[i, :L], dtype=int)]
+        rows = np.abs(values[order][None, :] - true_vals[:, None]).argmin(axis=1)
+        bottom.plot(t, rows, "o", color="C1", ms=2.5, label="true state")
+    bottom.set_ylabel("state value")
+    bottom.set_xlabel("t")
+    bottom.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title or f"model {batch.model.name!r}, sequence {i}: filtered belief b_t")
+    return fig
