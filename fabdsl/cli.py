@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FAB shrinkage only: no delete or merge moves")
     p.add_argument("--merge", action="store_true",
                    help="also try merge moves (two states into one) after delete moves")
+    p.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                   help="processes for restarts and move candidates (same result as 1)")
+    p.add_argument("--kernel", choices=["auto", "compiled", "numpy"], default="auto",
+                   help="forward-backward: compiled (numba, the 'fast' extra), numpy, or "
+                        "auto (compiled when numba is installed)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress and no summary")
     p.set_defaults(run=run_fit)
 
@@ -168,7 +173,7 @@ def run_fit(args) -> int:
     data = api.load_data(args.data, model)
     if args.out:
         _check_writable(args.out, "result file")
-    extra = _baseline_options(args)
+    extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}
     progress = None if args.quiet else Progress()
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,

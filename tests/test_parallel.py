@@ -45,3 +45,23 @@ def test_jobs_must_be_a_positive_integer():
     model = fd.load_model(ROOT / "models" / "paper_synthetic.py")
     with pytest.raises(fd.FabdslError, match="jobs must be an integer of at least 1"):
         fd.fit(model, DATA, jobs=0)
+
+
+def test_cli_jobs_and_kernel(tmp_path):
+    """fabdsl fit --jobs 2 writes the result of --jobs 1; --kernel numpy agrees to 1e-9."""
+    import json
+    import subprocess
+    import sys
+
+    def run(*flags):
+        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}.json"
+        subprocess.run([sys.executable, "-m", "fabdsl", "fit", str(ROOT / "models" /
+                        "paper_synthetic.py"), str(DATA), "--restarts", "2", "--quiet",
+                        "--out", str(out), *flags], check=True, cwd=ROOT)
+        return json.loads(out.read_text())
+
+    one, two, plain = run("--jobs", "1"), run("--jobs", "2"), run("--kernel", "numpy")
+    assert one["wfic"] == two["wfic"] and one["states"] == two["states"]
+    assert plain["n_states"] == one["n_states"]
+    assert plain["wfic"] == pytest.approx(one["wfic"], rel=1e-9)
+    assert one["options"]["jobs"] == 1 and two["options"]["jobs"] == 2
