@@ -50,6 +50,7 @@ FLUSH = 512  # steps summed into local accumulators before they are added to the
 BLOCK = 256  # steps whose exponentials are taken together (2 x 16 KiB scratch at K = 8)
 CHUNKS_PER_THREAD = 8  # chunks are handed out one at a time, so unequal lengths balance
 PARALLEL_MIN_WORK = 2**21  # steps x K^2 below which threads cost more than they save
+_SERIAL_ONLY = False  # set in forked workers, see `serial_only`
 
 # exp(v) = 2^k exp(r), k = round(v / ln 2), |r| <= ln(2) / 2, exp(r) by its Taylor polynomial
 # of degree 12 (truncation below 2e-16; measured error under 1.5 ulp). Written so that LLVM
@@ -95,6 +96,14 @@ _compiled = False
 
 
 @cache
+def serial_only() -> None:
+    """Never start numba's threads in this process: a forked worker (``jobs``) inherits
+    the parent's thread pool state, which threading layers such as OpenMP do not survive;
+    the workers are the parallelism there."""
+    global _SERIAL_ONLY
+    _SERIAL_ONLY = True
+
+
 def available() -> bool:
     """Whether numba can be imported, so the compiled kernels can be used.
 
@@ -547,7 +556,7 @@ def _run(gauss, log_e, x, mu, h, cst, p0, A, index, lengths, pairs, q, t_store):
     threads = numba.get_num_threads()
     work = int(lengths.sum()) * K * K
     log_z = np.zeros(n)
-    parallel = threads >= 2 and work >= PARALLEL_MIN_WORK
+    parallel = not _SERIAL_ONLY and threads >= 2 and work >= PARALLEL_MIN_WORK
     if parallel and n < threads:
         scratch = np.empty((1, t_store, K)) if gauss else None  # q is the store otherwise
         outer = np.zeros((2, M, K, K))

@@ -11,11 +11,14 @@ from __future__ import annotations
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 
+from . import fb_compiled
+
 _ENGINE = None  # the engine a forked worker inherited
 
 
 def _quiet_worker() -> None:
     _ENGINE.progress = None  # the parent reports progress; workers would interleave
+    fb_compiled.serial_only()
 
 
 def _call(task):
