@@ -180,5 +180,5 @@ def test_missing_feature_key_is_a_data_error():
         dataset_from_arrays(cm, arrays)
     arrays = simulated(1, n=5, T=4)
     arrays["features"][2, 1, 0] = np.nan
-    with pytest.raises(fd.DataError, match="'features' is not finite at sequence 2, step 1"):
+    with pytest.raises(fd.DataError, match="'features' has NaN or infinity at sequence 2, step 1"):
         dataset_from_arrays(cm, arrays)

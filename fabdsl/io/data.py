@@ -98,24 +98,8 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
 
     actions = None
     if act_var is not None:
-        if "actions" not in arrays:
-            raise DataError(
-                f"{source}: key 'actions' is missing, but the model declares an action space; "
-                f"found {sorted(arrays)}"
-            )
-        actions = _as_steps(arrays["actions"], act_var.space, source, "actions")
-        if actions.shape[:2] != (n, T):
-            raise DataError(
-                f"{source}: 'actions' has shape {arrays['actions'].shape} but 'observations' "
-                f"has {arrays['observations'].shape}; both need (n, T, ...) with the same n and T"
-            )
-        bad = ~np.isfinite(actions).all(axis=-1) & mask
-        if bad.any():
-            i, t = np.argwhere(bad)[0]
-            raise DataError(
-                f"{source}: 'actions' has NaN or infinity at sequence {i}, step {t} "
-                f"({int(bad.sum())} such steps); actions must be finite"
-            )
+        actions = _finite_steps(arrays, "actions", act_var.space, (n, T), mask, source,
+                                "an action space")
         if act_var.space.discrete:
             _check_categories(actions, mask, act_var.space.n, source, "actions", allow_nan=False)
         actions = np.where(mask[..., None], actions, 0.0)
@@ -149,22 +133,29 @@ def _features(arrays, var, n, T, mask, source):
     """The declared feature columns, finite inside every sequence; None if not declared."""
     if var is None:
         return None
-    if "features" not in arrays:
+    feats = _finite_steps(arrays, "features", var.space, (n, T), mask, source,
+                          f"feature columns ({var.space.describe()})")
+    return np.where(mask[..., None], feats, 0.0)
+
+
+def _finite_steps(arrays, key, space, shape, mask, source, declared: str) -> np.ndarray:
+    """arrays[key] as (n, T, width), finite inside every sequence; `declared` says what in
+    the model needs the key."""
+    if key not in arrays:
+        raise DataError(f"{source}: key '{key}' is missing, but the model declares {declared}; "
+                        f"found {sorted(arrays)}")
+    out = _as_steps(arrays[key], space, source, key)
+    if out.shape[:2] != shape:
         raise DataError(
-            f"{source}: key 'features' is missing, but the model declares feature columns "
-            f"({var.space.describe()}); found {sorted(arrays)}"
+            f"{source}: '{key}' has shape {arrays[key].shape} but 'observations' has "
+            f"{arrays['observations'].shape}; both need (n, T, ...) with the same n and T"
         )
-    feats = _as_steps(arrays["features"], var.space, source, "features")
-    if feats.shape[:2] != (n, T):
-        raise DataError(
-            f"{source}: 'features' has shape {arrays['features'].shape}; expected (n, T, ...) "
-            f"with n = {n} and T = {T} as 'observations'"
-        )
-    bad = ~np.isfinite(feats).all(axis=-1) & mask
+    bad = ~np.isfinite(out).all(axis=-1) & mask
     if bad.any():
         i, t = np.argwhere(bad)[0]
-        raise DataError(f"{source}: 'features' is not finite at sequence {i}, step {t}")
-    return np.where(mask[..., None], feats, 0.0)
+        raise DataError(f"{source}: '{key}' has NaN or infinity at sequence {i}, step {t} "
+                        f"({int(bad.sum())} such steps); {key} must be finite")
+    return out
 
 
 def _as_steps(arr, space, source, key) -> np.ndarray:
