@@ -365,7 +365,9 @@ class Engine:
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
     """sum(a * b) without the (n, T, K) product."""
-    return float(np.vdot(np.ascontiguousarray(a).ravel(), np.ascontiguousarray(b).ravel()))
+    # einsum's own loop: no temporary, and no BLAS call (OpenBLAS threads spinning on a
+    # busy machine made np.vdot 100 times slower here)
+    return float(np.einsum("ijk,ijk->", a, b))
 
 
 def renormalise(q: np.ndarray, mask: np.ndarray) -> np.ndarray:
