@@ -10,6 +10,7 @@ import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .fabps import Engine, FitOptions, PathState, renormalise
 from .parallel import Runner
@@ -30,7 +31,10 @@ def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
     """
     engine = Engine(problem, options, progress)
     seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
-    with Runner(engine, options.jobs) as runner:
+    # BLAS threads never pay on K x K matrices, and idle OpenBLAS threads spin: measured,
+    # they made L-BFGS M-steps 10 times and the compiled kernel 2 times slower when the
+    # cores were shared
+    with threadpool_limits(1, user_api="blas"), Runner(engine, options.jobs) as runner:
         if len(seeds) > 1:
             paths = runner.map(run_restart, [(r, seed, None) for r, seed in enumerate(seeds)])
         else:
