@@ -29,7 +29,6 @@ class CompiledLinearGaussian:
     """A `LinearGaussian` declaration: feature functions, counts and JSON parameters."""
 
     kind = "linear-gaussian"
-    free = True
 
     def __init__(self, decl: LinearGaussian, variable, model, where: str):
         self.family = decl

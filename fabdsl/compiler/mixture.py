@@ -40,7 +40,6 @@ class CompiledMixture:
         self.J = decl.max_components
         self.D_component = int(self.component.count)
         self.count = J_SYMBOL * self.component.count + J_SYMBOL - 1
-        self.free = True
 
     @property
     def mstep_kind(self) -> str:
