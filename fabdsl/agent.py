@@ -209,11 +209,7 @@ class AgentBatch:
 
     def transition_matrices(self, actions: np.ndarray) -> np.ndarray:
         """p(k | k', a) as (n, K', K) for each row's previous action (n, width)."""
-        n = len(actions)
-        tp = self.params["transition"]
-        # step_probs gives one from-state per row: K calls, each vectorised over agents
-        return np.stack([self._transition.step_probs(tp, self.values, np.full(n, k), actions)
-                         for k in range(self.K)], axis=1)
+        return self._transition.step_matrices(self.params["transition"], self.values, actions)
 
     def _update(self, belief, previous_actions, observations) -> np.ndarray:
         if belief is None:

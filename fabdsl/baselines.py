@@ -83,7 +83,7 @@ def with_max_components(model, J: int) -> CompiledModel:
     variant.variables = dict(decl.variables)
     variant.variables["action"] = dataclasses.replace(
         act, family=Mixture(mix.component, max_components=int(J), min_weight=mix.min_weight))
-    return compile_model(variant, where=compiled.where, source=compiled._source)
+    return compile_model(variant, where=compiled.where, source=compiled.source)
 
 
 def _grid_points(compiled: CompiledModel, k_range, j_range) -> tuple[list[int], list | None]:

@@ -46,6 +46,11 @@ def _xlogy_sum(counts: np.ndarray, probs: np.ndarray) -> float:
     return float(np.sum(np.where(counts > 0, counts * np.log(np.maximum(probs, TINY)), 0.0)))
 
 
+def _rows(matrices: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """Row `states[i]` of each matrix i: (n, K', K) -> (n, K)."""
+    return matrices[np.arange(len(states)), states]
+
+
 def nearest_ranks(values: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Rank of each state value by distance to `target` (..., K'): (..., K', K).
 
@@ -121,11 +126,16 @@ class TabularTransition:
     def expected_loglik(self, stats, params) -> float:
         return _xlogy_sum(stats, params["probs"])
 
+    def step_matrices(self, params, values, prev_action) -> np.ndarray:
+        """(n, K', K): p(k | k', a) for each row's previous action (n, width)."""
+        table = params["probs"]
+        a = prev_action[:, 0].astype(np.int64) if self.by_action else np.zeros(len(prev_action),
+                                                                                 int)
+        return table[a]
+
     def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
         """(n, K): distribution of the next state given each row's state index and action."""
-        table = params["probs"]
-        a = prev_action[:, 0].astype(np.int64) if self.by_action else np.zeros(len(prev_state), int)
-        return table[a, prev_state]
+        return _rows(self.step_matrices(params, values, prev_action), prev_state)
 
     def restrict(self, params, keep) -> dict:
         probs = params["probs"][:, keep][:, :, keep]
@@ -232,11 +242,13 @@ class NearestRankTransition:
         target = broadcast(self._target(values, *acts), shape)
         return nearest_ranks(values, target)
 
+    def step_matrices(self, params, values, prev_action) -> np.ndarray:
+        """(n, K', K): p(k | k', a) for each row's previous action (n, width)."""
+        return params["probs"][self._ranks_from(values, prev_action)]
+
     def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
         """(n, K): distribution of the next state given each row's state index and action."""
-        ranks = self._ranks_from(values, prev_action)  # (n, K', K)
-        rows = ranks[np.arange(len(prev_state)), prev_state]
-        return params["probs"][rows]
+        return _rows(self.step_matrices(params, values, prev_action), prev_state)
 
     def matrices(self, params, values, t0, t1):
         ranks, index = self.patterns(values)

@@ -504,6 +504,10 @@ class CompiledFamily:
         return FamilyEmission(self, x, mask, weighted)
 
     # ---- parameters as JSON ------------------------------------------------------------
+    def complexity(self, params: dict, k: int) -> None:
+        """A plain family's complexity is fixed: nothing chosen to report."""
+        return None
+
     def state_to_json(self, params: dict, k: int) -> dict:
         """State k's free parameters: a float, or a list for vector data or parameters."""
         out = {}

@@ -174,9 +174,6 @@ class MixtureEmission(Emission):
     def state_dims(self, params: dict, K: int) -> np.ndarray:
         return np.sum(params["active"] > 0, axis=1) - 1.0
 
-    def _flat(self, params: dict) -> dict:
-        return self.compiled.flat(params)
-
     def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
         return np.swapaxes(arr.reshape(self.J, K, *arr.shape[1:]), 0, 1)
 
@@ -271,7 +268,7 @@ class MixtureEmission(Emission):
         if previous is None:
             prev_flat = self.comp.initial_params(self.x, comp_w, self.floor)
         else:
-            prev_flat = self._flat(previous)
+            prev_flat = self.compiled.flat(previous)
         fitted = self.comp.fit(self.x, comp_w, rep_values, prev_flat, self.floor)
         out = {"weights": mix, "active": active.astype(float), "occupancy": occ}
         keep = active.T.reshape(-1)

@@ -60,6 +60,11 @@ class CompiledModel:
          self.reward_uses_observation) = self._compile_reward(obs, act)
 
     @property
+    def source(self) -> str | None:
+        """The model file's text (None for a model built in Python)."""
+        return self._source
+
+    @property
     def source_hash(self) -> str:
         """SHA-256 of the model file, or of the compiled description for a model built in
         Python (so two different declarations never share a hash)."""

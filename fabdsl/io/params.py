@@ -22,9 +22,9 @@ def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -
             row[role] = {}
         for i, (role, fam) in enumerate(present):
             row[role] = fam.state_to_json(params["emissions"][i], k)
-            chosen = getattr(fam, "complexity", None)  # families whose complexity is chosen
+            chosen = fam.complexity(params["emissions"][i], k)  # None: fixed complexity
             if chosen is not None:
-                row.setdefault("complexity", {})[role] = chosen(params["emissions"][i], k)
+                row.setdefault("complexity", {})[role] = chosen
         rows.append(row)
     trans, init = compiled.transition_piece(), compiled.initial_piece()
     return {"states": rows, "transition": trans.to_json(params["transition"]),
