@@ -313,10 +313,11 @@ class InitialDistribution:
             return {"probs": _normalise_rows(self.fixed[states])}
         return {"probs": np.full(K, 1.0 / K)}
 
-    def mstep(self, q_first, params):
+    def mstep(self, first: np.ndarray, params):
+        """From the posterior of the first steps summed over sequences, (K,)."""
         if not self.learned:
             return params
-        return {"probs": _normalise_rows(q_first.sum(axis=0))}
+        return {"probs": _normalise_rows(first)}
 
     def log_probs(self, params):
         return np.log(np.maximum(params["probs"], TINY))

@@ -11,11 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from . import fb_compiled
-from .criterion import PenaltyTerm, fab_log_factor, penalty
+from .criterion import PenaltyTerm, fab_log_factor, fab_scales, penalty
 from .forward_backward import forward_backward
+from .init import initial_posterior
 from .problem import Problem
 from .weights import reward_to_go, transform
 
@@ -135,18 +135,22 @@ class Engine:
     # ---- weights and penalties ------------------------------------------------------------
     def weights(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Step weights (n, T): reward-based under wfic, all 1 under fic and ml."""
-        p = self.p
         if not self.reward_weighted:
             return self.mask.astype(float)
         if self._fixed_w is not None:
             return self._fixed_w
-        r = p.step_rewards(p.values[states], q)
-        opts = p.weight_options
-        w = transform(reward_to_go(r, self.mask, p.discount), self.mask, opts.transform,
-                      opts.normalise, opts.tau, p.data.source)
-        if not p.reward_depends_on_state:
+        opts = self.p.weight_options
+        Q = self.reward_to_go(states, q)
+        w = transform(Q, self.mask, opts.transform, opts.normalise, opts.tau,
+                      self.p.data.source)
+        if not self.p.reward_depends_on_state:
             self._fixed_w = w
         return w
+
+    def reward_to_go(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(n, T) discounted reward-to-go, the reward expected under q where it has s."""
+        p = self.p
+        return reward_to_go(p.step_rewards(p.values[states], q), self.mask, p.discount)
 
     def penalty_terms(self, K: int, w: np.ndarray, params: dict | None = None
                       ) -> list[PenaltyTerm]:
@@ -211,12 +215,21 @@ class Engine:
 
     def estep(self, states, params, logs, w, q_prev, penalise=True):
         """Posterior of the FAB-tilted chain; returns q, transition stats, entropy, log Z."""
+        terms = self.penalty_terms(len(states), w, params) if penalise else []
+        scales = fab_scales(terms, [t.occupancy(q_prev) for t in terms]) if terms else []
+        q, stats, dot, first, log_z = self.estep_local(states, params, logs, w, terms, scales)
+        expected = self.expected_from(dot, first, stats, params)
+        return q, stats, float(log_z - expected), float(log_z)
+
+    def estep_local(self, states, params, logs, w, terms, scales):
+        """Forward-backward on this engine's data, the FAB factors given by `scales`.
+
+        Returns q, the transition statistics, sum q log p*, sum_i q[i, 0] and sum log Z:
+        sums that add up over the parts of sharded data."""
         values = self.p.values[states]
         K = len(states)
         log_star = self.combine(logs, w)
-        terms = self.penalty_terms(K, w, params) if penalise else []
-        log_delta = fab_log_factor(terms, q_prev) if terms else 0.0
-        log_e = log_star + log_delta if terms else log_star
+        log_e = log_star + fab_log_factor(terms, None, scales) if terms else log_star
         trans, tp = self.p.transition, params["transition"]
         stats = trans.new_stats(K)
         log_p0 = self.p.initial.log_probs(params["initial"])
@@ -230,10 +243,14 @@ class Engine:
                 log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1),
                 self.p.lengths, lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
             )
-        expected = (_dot(q, log_e) + np.sum(q[:, 0] * log_p0)
-                    + trans.expected_loglik(stats, tp))
-        entropy = float(np.sum(log_z) - expected)
-        return q, stats, entropy, float(np.sum(log_z))
+        return q, stats, _dot(q, log_e), q[:, 0].sum(axis=0), float(np.sum(log_z))
+
+    def expected_from(self, dot: float, first: np.ndarray, trans_stats, params) -> float:
+        """E_q[log p*] from its sums: the emissions' `dot`, the first steps' posterior and
+        the transition statistics."""
+        log_p0 = self.p.initial.log_probs(params["initial"])
+        return float(dot + first @ log_p0
+                     + self.p.transition.expected_loglik(trans_stats, params["transition"]))
 
     def mstep(self, states, q, w, trans_stats, previous) -> dict:
         values = self.p.values[states]
@@ -250,14 +267,13 @@ class Engine:
             transition = self.p.transition.mstep(trans_stats, values)
         prev_init = previous["initial"] if previous is not None else \
             self.p.initial.init_params(len(states), states)
-        initial = self.p.initial.mstep(q[:, 0], prev_init)
+        initial = self.p.initial.mstep(q[:, 0].sum(axis=0), prev_init)
         return {"emissions": emissions, "transition": transition, "initial": initial}
 
     def expected_log_star(self, q, logs, w, trans_stats, params) -> float:
         """E_q[log p*] at `params`, from the posterior and the transition statistics."""
-        log_p0 = self.p.initial.log_probs(params["initial"])
-        return float(_dot(q, self.combine(logs, w)) + np.sum(q[:, 0] * log_p0)
-                     + self.p.transition.expected_loglik(trans_stats, params["transition"]))
+        return self.expected_from(_dot(q, self.combine(logs, w)), q[:, 0].sum(axis=0),
+                                  trans_stats, params)
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
         """wFIC at (q, params); `logs` are the emissions' criterion terms (`bound_logs`)."""
@@ -376,80 +392,3 @@ def renormalise(q: np.ndarray, mask: np.ndarray) -> np.ndarray:
     K = q.shape[-1]
     out = np.where(total > 1e-300, q / np.where(total > 1e-300, total, 1.0), 1.0 / K)
     return out * mask[..., None]
-
-
-def initial_posterior(problem, states, rng, method: str) -> np.ndarray:
-    """q(0): k-means++ clusters on the standardised step features, ordered like the state
-    values, softened with Dirichlet noise; or plain Dirichlet rows ("random")."""
-    mask = problem.mask
-    n, T = mask.shape
-    K = len(states)
-    noise = rng.dirichlet(np.ones(K), size=(n, T))
-    if method == "random" or K == 1:
-        return noise * mask[..., None]
-    feats = [np.nan_to_num(e_x) for e_x in _step_features(problem)]
-    X = np.concatenate(feats, axis=-1)[mask]
-    sd = X.std(axis=0)
-    X = (X - X.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
-    centres = _kmeans(X, K, rng)
-    hard = np.zeros((len(X), K))
-    hard[np.arange(len(X)), _nearest(X, centres)] = 1.0
-    hard = hard[:, _match_clusters(problem, states, hard, centres)]
-    q = np.zeros((n, T, K))
-    q[mask] = 0.8 * hard + 0.2 * noise[mask]
-    return q
-
-
-def _match_clusters(problem, states, hard, centres) -> np.ndarray:
-    """Column order that gives each state a cluster.
-
-    State values carry meaning when a family is known (``N(o; s, 1)``): clusters then go to
-    the states under which their steps are most likely (an optimal assignment). Without a
-    known family the values are labels, and clusters follow the first feature's order.
-    """
-    values = problem.values[states]
-    known = [e for e in problem.emissions if e.n_free() == 0]
-    if not known:
-        return np.argsort(centres[:, 0])[np.argsort(np.argsort(values))]
-    mask = problem.mask
-    loglik = sum(e.log_density({}, values)[mask] for e in known)  # (N, K)
-    score = hard.T @ loglik  # cluster c under state k
-    clusters, assigned = linear_sum_assignment(-score)
-    order = np.empty(len(values), dtype=int)
-    order[assigned] = clusters
-    return order
-
-
-def _step_features(problem):
-    data = problem.data
-    out = [data.observations]
-    if data.actions is not None:
-        out.append(data.actions)
-    return out
-
-
-def _nearest(X: np.ndarray, centres: np.ndarray, chunk: int = 2**18) -> np.ndarray:
-    """Index of the nearest centre of each row, in chunks (no (N, K, d) array at once)."""
-    out = np.empty(len(X), dtype=np.int64)
-    for i in range(0, len(X), chunk):
-        block = X[i : i + chunk]
-        out[i : i + chunk] = ((block[:, None, :] - centres[None]) ** 2).sum(-1).argmin(axis=1)
-    return out
-
-
-def _kmeans(X: np.ndarray, K: int, rng: np.random.Generator, iters: int = 10) -> np.ndarray:
-    """k-means++ seeding and a few Lloyd steps on a subsample."""
-    if len(X) > 5000:
-        X = X[rng.choice(len(X), 5000, replace=False)]
-    centres = [X[rng.integers(len(X))]]
-    for _ in range(1, K):
-        d2 = np.min(((X[:, None, :] - np.array(centres)[None]) ** 2).sum(-1), axis=1)
-        prob = d2 / d2.sum() if d2.sum() > 0 else np.full(len(X), 1.0 / len(X))
-        centres.append(X[rng.choice(len(X), p=prob)])
-    C = np.array(centres)
-    for _ in range(iters):
-        lab = _nearest(X, C)
-        for k in range(K):
-            if np.any(lab == k):
-                C[k] = X[lab == k].mean(axis=0)
-    return C

@@ -109,7 +109,8 @@ class Initial(Protocol):
 
     def log_probs(self, params: dict) -> np.ndarray: ...
 
-    def mstep(self, q_first: np.ndarray, params: dict) -> dict: ...
+    def mstep(self, first: np.ndarray, params: dict) -> dict:
+        """From sum_i q[i, 0, k], the first steps' posterior summed over sequences."""
 
     def restrict(self, params: dict, keep: np.ndarray) -> dict: ...
 

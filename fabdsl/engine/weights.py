@@ -21,27 +21,65 @@ def transform(Q: np.ndarray, mask: np.ndarray, transform: str, normalise: str, t
               source: str = "data") -> np.ndarray:
     """Non-negative step weights from reward-to-go: ``shift``, ``exp`` or ``raw``, then
     ``mean`` normalisation (mean weight 1 over all steps) or ``none``."""
+    summary = weight_summary(Q, mask, transform, tau, source)
+    return apply_weights(Q, mask, transform, normalise, tau, combine_summaries([summary], tau))
+
+
+def weight_summary(Q: np.ndarray, mask: np.ndarray, transform: str, tau: float,
+                   source: str = "data", first_sequence: int = 0) -> dict:
+    """What the transform needs from one part of the data: combined over the parts of a
+    sharded data set by `combine_summaries`, it gives the constants of `apply_weights`.
+
+    `first_sequence` is the index of this part's first sequence, for messages."""
+    if transform not in ("shift", "exp", "raw"):
+        raise ValueError(f"unknown weight transform {transform!r}")
     valid = Q[mask]
-    if transform == "shift":
-        w = Q - valid.min()
-        if not np.any(w[mask] > 0):  # constant reward-to-go carries no preference
-            w = np.ones_like(Q)
-    elif transform == "exp":
-        w = np.exp((Q - valid.max()) / tau)
-    elif transform == "raw":
+    n = valid.size
+    out = {"n": n, "sum": float(valid.sum()), "min": float(valid.min()) if n else np.inf,
+           "max": float(valid.max()) if n else -np.inf}
+    if transform == "exp":  # sum of exp((Q - max) / tau), combined like a logsumexp
+        out["sum_exp"] = float(np.exp((valid - out["max"]) / tau).sum()) if n else 0.0
+    if transform == "raw":
         bad = (Q < 0) & mask
         if bad.any():
             i, t = np.argwhere(bad)[0]
             raise DataError(
-                f"{source}: the reward-to-go is negative ({Q[i, t]:.4g}) at sequence {i}, step "
-                f"{t}, but weights must be >= 0 under Weights(transform='raw'); use 'shift' "
-                f"or 'exp'"
+                f"{source}: the reward-to-go is negative ({Q[i, t]:.4g}) at sequence "
+                f"{first_sequence + i}, step {t}, but weights must be >= 0 under "
+                f"Weights(transform='raw'); use 'shift' or 'exp'"
             )
-        w = Q.copy()
+    return out
+
+
+def combine_summaries(parts: list[dict], tau: float) -> dict:
+    """The global constants of the transform from the summaries of every part."""
+    n = sum(p["n"] for p in parts)
+    lo = min(p["min"] for p in parts)
+    hi = max(p["max"] for p in parts)
+    total = sum(p["sum"] for p in parts)
+    out = {"n": n, "min": lo, "max": hi, "sum": total}
+    if "sum_exp" in parts[0]:
+        out["sum_exp"] = sum(p["sum_exp"] * np.exp((p["max"] - hi) / tau)
+                             for p in parts if p["n"])
+    return out
+
+
+def apply_weights(Q: np.ndarray, mask: np.ndarray, transform: str, normalise: str,
+                  tau: float, constants: dict) -> np.ndarray:
+    """Weights of one part of the data, from the global `constants`."""
+    n = constants["n"]
+    if transform == "shift":
+        constant = not constants["max"] > constants["min"]  # no preference: weights 1
+        w = np.ones_like(Q) if constant else Q - constants["min"]
+        total = n if constant else constants["sum"] - n * constants["min"]
+    elif transform == "exp":
+        w = np.exp((Q - constants["max"]) / tau)
+        total = constants["sum_exp"]
     else:
-        raise ValueError(f"unknown weight transform {transform!r}")
+        w = Q.copy()
+        total = constants["sum"]
     w = np.where(mask, w, 0.0)
     if normalise == "mean":
-        mean = w[mask].mean()
+        mean = total / n if n else 0.0
         w = w / mean if mean > 0 else np.where(mask, 1.0, 0.0)
     return w
