@@ -28,7 +28,6 @@ from .compiler.linear import S_SYMBOL, CompiledLinearGaussian
 from .compiler.mixture import J_SYMBOL, CompiledMixture
 from .compiler.model import CompiledModel, compile_model
 from .errors import FabdslError
-from .io.data import Dataset
 from .language.structured import Mixture
 from .result import FitResult
 
@@ -213,9 +212,9 @@ def fit_cv(model, data, k_range: Iterable[int] | None = None,
         scores = []
         for f, test in enumerate(groups):
             train = np.setdiff1d(order, test)
-            res = fit(variant, _subset(data, train, f"fold {f} training"), max_states=K,
+            res = fit(variant, data.sequences(train, f"fold {f} training"), max_states=K,
                       progress=progress, **opts)
-            scores.append(res.log_likelihood(_subset(data, test, f"fold {f} held out")))
+            scores.append(res.log_likelihood(data.sequences(test, f"fold {f} held out")))
         entry = {"n_states": K}
         if J is not None:
             entry["n_components"] = J
@@ -229,16 +228,6 @@ def fit_cv(model, data, k_range: Iterable[int] | None = None,
     best = fit(variant, data, max_states=K, progress=progress, **opts)
     return _grid_result(best, "cv", best_score, grid, ks, js, started,
                         {"folds": int(folds)})
-
-
-def _subset(data: Dataset, idx: np.ndarray, label: str) -> Dataset:
-    """The sequences `idx` of a data set (sequences are independent, so a fold is rows)."""
-    def rows(a):
-        return None if a is None else a[idx]
-    return dataclasses.replace(
-        data, observations=data.observations[idx], actions=rows(data.actions),
-        lengths=data.lengths[idx], rewards=rows(data.rewards), states=rows(data.states),
-        features=rows(data.features), source=f"{data.source} ({label})")
 
 
 def _grid_result(best: FitResult, criterion, value, grid, ks, js, started,

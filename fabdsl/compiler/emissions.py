@@ -14,8 +14,19 @@ if TYPE_CHECKING:
 CHUNK = 2**16  # rows of data per vectorised log-density evaluation
 
 
+def floor_of(spread: np.ndarray) -> np.ndarray:
+    """The smallest scale an M-step may return: 1e-3 of the data's spread (1 if none)."""
+    return 1e-3 * np.where(spread > 0, spread, 1.0)
+
+
 class FamilyEmission(Emission):
-    """One plain family's term of the per-step emission, on its data column."""
+    """One plain family's term of the per-step emission, on its data column.
+
+    Its M-step is a family's `solve` on sums over the rows (`partial`), so the same code
+    fits data held in one piece (`mstep`) and data in shards (`fabdsl.engine.sharded`).
+    """
+
+    distributable = True
 
     def __init__(self, fam: CompiledFamily, x: np.ndarray, mask: np.ndarray, weighted: bool):
         self.fam = fam
@@ -24,8 +35,7 @@ class FamilyEmission(Emission):
         self.observed = mask & ~np.isnan(x).any(axis=-1)
         self.x = x[self.observed]
         spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
-        spread = np.where(spread > 0, spread, 1.0)
-        self.floor = 1e-3 * spread
+        self.floor = floor_of(spread)
         self._fixed_cache = (None, None)
         self._rows = np.flatnonzero(self.observed)  # flat (n * T) positions of self.x
         self._all = bool(self.observed.all())
@@ -51,10 +61,23 @@ class FamilyEmission(Emission):
             self._fixed_cache = (key, out)
         return out
 
+    def rows(self, weights: np.ndarray) -> np.ndarray:
+        """(N, K) weights of the observed rows of an (n, T, K) array."""
+        # every step observed (the usual case): a view, not an (N, K) copy
+        return weights.reshape(-1, weights.shape[-1]) if self._all else weights[self.observed]
+
     def mstep(self, weights, values, previous, penalise: bool = True,
               shrink: float = 0.0) -> dict:
-        # every step observed (the usual case): a view, not an (N, K) copy
-        w = weights.reshape(-1, weights.shape[-1]) if self._all else weights[self.observed]
-        if previous is None:
-            previous = self.fam.initial_params(self.x, w, self.floor)
-        return self.fam.fit(self.x, w, values, previous, self.floor)
+        return self.fam.fit(self.x, self.rows(weights), values, previous, self.floor)
+
+    def partial(self, weights, values, name: str, *args):
+        return self.fam.partial(name, self.x, self.rows(weights), values, *args)
+
+    def solve(self, reduce, values, previous, floor) -> dict:
+        return self.fam.solve(reduce, values, previous, floor)
+
+    def column_sums(self) -> tuple[int, np.ndarray]:
+        return len(self.x), self.x.sum(axis=0)
+
+    def column_spread(self, mean: np.ndarray) -> np.ndarray:
+        return ((self.x - mean) ** 2).sum(axis=0)

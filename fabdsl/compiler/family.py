@@ -29,7 +29,7 @@ from ..language.constraints import Constraint, simplex
 from ..language.families import Family, Free
 from ..language.model import Variable
 from . import cache
-from .mstep import ClosedFormMStep, NumericalMStep, derive_closed_form
+from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, derive_closed_form
 from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)
@@ -408,16 +408,33 @@ class CompiledFamily:
         return broadcast(out, (x.shape[0], K, self.width)).sum(axis=-1)
 
     def fit(self, x, weights, values, previous, floor):
-        """Weighted MLE per state; weights is (N, K)."""
+        """Weighted MLE per state; weights is (N, K); `previous` None: a moment start."""
+        return self.solve(LocalRows(self, x, weights, values), values, previous, floor)
+
+    def solve(self, reduce, values, previous, floor):
+        """Weighted MLE per state from the sums ``reduce(name, *args)`` of `partial` over
+        the data, wherever they are held."""
         if self.mstep is None:
             return {}
-        return self.mstep(x, weights, values, previous, floor)
+        if previous is None:
+            previous = self._moment_start(reduce("moments"), floor)
+        return self.mstep.solve(reduce, values, previous, floor)
+
+    def partial(self, name: str, x, weights, values, *args):
+        """One part's contribution to a sum `solve` asks for; rows x (N, width)."""
+        if name == "moments":
+            return weights.sum(axis=0), weights.T @ x, weights.T @ (x**2)
+        return self.mstep.partial(name, x, weights, values, *args)
 
     def initial_params(self, x, weights, floor) -> dict[str, np.ndarray]:
         """A moment-based starting point for a numerical M-step."""
-        total = np.maximum(weights.sum(axis=0), 1e-300)[:, None]
-        mean = weights.T @ x / total
-        var = weights.T @ (x**2) / total - mean**2
+        return self._moment_start(self.partial("moments", x, weights, None), floor)
+
+    def _moment_start(self, moments, floor) -> dict[str, np.ndarray]:
+        w_sum, wx, wx2 = moments
+        total = np.maximum(w_sum, 1e-300)[:, None]
+        mean = wx / total
+        var = wx2 / total - mean**2
         params = {}
         for p in self.free:
             name = p.constraint.name

@@ -78,14 +78,13 @@ class ClosedFormMStep:
         self._root_fns = [lambdify([*S, s, c], list(root)) for root in roots]
         self._objective_fn = lambdify([*S, s, c, *fam.param_symbols], objective)
 
-    def centres(self, x, weights) -> np.ndarray:
-        """(K, width) weighted mean of each state's data (0 where it has no weight)."""
-        if not self.centred:
-            return np.zeros((weights.shape[1], x.shape[1]))
-        total = weights.sum(axis=0)[:, None]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = np.where(total > 0, (weights.T @ x) / np.where(total > 0, total, 1.0), 0.0)
-        return c
+    def partial(self, name: str, x, weights, values, *args):
+        """A sum over the rows of `x` that `solve` asks for (see `LocalRows`)."""
+        if name == "centres":
+            return weights.sum(axis=0), weights.T @ x
+        if name == "statistics":
+            return self.statistics(x, weights, values, *args)
+        raise ValueError(f"closed-form M-step: unknown sum {name!r}")
 
     def statistics(self, x, weights, values, centres=None, chunk: int = 2**16):
         """S_m = sum_n weights[n, k] h_m(x_n - c_k, v_k), each (K, width).
@@ -114,20 +113,25 @@ class ClosedFormMStep:
                 out.append(weights.T @ h)
         return out
 
-    def __call__(self, x, weights, values, previous, floor):
+    def solve(self, reduce, values, previous, floor):
         """Per state, the best root after projection onto the constraints.
 
         A maximum on the boundary (an unseen category, a zero variance) makes the raw root
         infeasible or its objective NaN (0 log 0); projecting it (probability floor,
         scale floor) gives the admissible point the M-step should return. A state whose
         root is undefined (no weight at all: 0 / 0 in a real parameter) keeps its previous
-        parameters.
+        parameters. `reduce(name, *args)` gives the sums of `partial` over all the data.
         """
         fam = self.fam
-        K = weights.shape[1]
+        K = len(values)
         shape = (K, fam.width)
-        centres = self.centres(x, weights)
-        S_vals = self.statistics(x, weights, values, centres)
+        centres = np.zeros(shape)
+        if self.centred:  # each state's weighted mean
+            total, wx = reduce("centres")
+            with np.errstate(invalid="ignore", divide="ignore"):
+                centres = np.where(total[:, None] > 0,
+                                   wx / np.where(total > 0, total, 1.0)[:, None], 0.0)
+        S_vals = reduce("statistics", centres)
         sv = values[:, None]
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
@@ -172,38 +176,55 @@ class NumericalMStep:
             i += ucols
         return params
 
-    def __call__(self, x, weights, values, previous, floor):
+    def partial(self, name: str, x, weights, values, *args):
+        """A sum over the rows of `x` that `solve` asks for (see `LocalRows`)."""
+        if name == "total":
+            return weights.sum(axis=0)
+        if name == "objective":  # state k at unconstrained point u
+            k, u = args
+            w = weights[:, k]
+            used = w > 0
+            return self._sums(x[used], w[used], values[k : k + 1], u)
+        raise ValueError(f"numerical M-step: unknown sum {name!r}")
+
+    def _sums(self, x, w, value, u):
+        """sum_n w_n log f(x_n) and its gradient in each parameter symbol, one state."""
+        fam = self.fam
+        xb, sb = x[:, None, :], value[None, :, None]
+        shape = (len(x), 1, fam.width)
+        wts = w[:, None, None]
+        args = [a[None] for a in fam.symbol_arrays(self._unpack(u))]
+        with np.errstate(all="ignore"):
+            f = float(np.sum(wts * broadcast(fam._logpdf(xb, sb, *args), shape)))
+            grads = [np.sum(wts * broadcast(g, shape), axis=0)
+                     for g in self._grad_fn(xb, sb, *args)]
+        return f, grads
+
+    def solve(self, reduce, values, previous, floor):
         """One L-BFGS run per state: the objective separates, and a state that stalls on a
-        kink (|x - loc|) must not stop the others."""
+        kink (|x - loc|) must not stop the others. `reduce(name, *args)` gives the sums of
+        `partial` over all the data."""
         fam = self.fam
         start = fam.project(previous, floor)
         out = {name: np.array(v, dtype=float) for name, v in start.items()}
-        for k in range(weights.shape[1]):
-            w = weights[:, k]
-            used = w > 0
-            if not w.sum() > 0:
+        totals = reduce("total")
+        for k in range(len(values)):
+            if not totals[k] > 0:
                 continue  # no data: keep the previous parameters
             row = {name: v[k : k + 1] for name, v in start.items()}
-            fitted = self._fit_state(x[used], w[used], values[k : k + 1], row)
+            fitted = self._fit_state(reduce, k, totals[k], row)
             for name, v in fitted.items():
                 out[name][k] = v[0]
         return fam.project(out, floor)
 
-    def _fit_state(self, x, w, value, start):
+    def _fit_state(self, reduce, k, total, start):
         fam = self.fam
-        total = w.sum()
-        xb, sb = x[:, None, :], value[None, :, None]
-        shape = (len(x), 1, fam.width)
-        wts = w[:, None, None]
 
         def objective(u):
             params = self._unpack(u)
-            args = [a[None] for a in fam.symbol_arrays(params)]
-            with np.errstate(all="ignore"):
-                f = broadcast(fam._logpdf(xb, sb, *args), shape)
-                value_ = -np.sum(wts * f) / total
-                grads = [-np.sum(wts * broadcast(g, shape), axis=0) / total
-                         for g in self._grad_fn(xb, sb, *args)]
+            f, grads = reduce("objective", k, u)
+            value_ = -f / total
+            grads = [-g / total for g in grads]
             if not np.isfinite(value_):
                 return 1e300, np.zeros_like(u)
             pieces, i = [], 0
@@ -217,3 +238,14 @@ class NumericalMStep:
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
+
+
+class LocalRows:
+    """``reduce(name, *args)`` over data held in one piece: the target's `partial` on the
+    rows `x` with `weights` (N, K). Sharded data sum the same `partial` over their parts."""
+
+    def __init__(self, target, x: np.ndarray, weights: np.ndarray, values: np.ndarray):
+        self.target, self.x, self.weights, self.values = target, x, weights, values
+
+    def __call__(self, name: str, *args):
+        return self.target.partial(name, self.x, self.weights, self.values, *args)

@@ -136,7 +136,7 @@ class Engine:
     def weights(self, states: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Step weights (n, T): reward-based under wfic, all 1 under fic and ml."""
         if not self.reward_weighted:
-            return self.mask.astype(float)
+            return self.unit_weights()
         if self._fixed_w is not None:
             return self._fixed_w
         opts = self.p.weight_options
@@ -156,20 +156,27 @@ class Engine:
                       ) -> list[PenaltyTerm]:
         """The per-state penalties; their D come from `params` where the complexity is
         chosen per state (None: each family's fixed count)."""
+        dims = self.penalty_dims(K, params)
+        if not dims:  # ml: nothing penalised
+            return []
+        coefs = [e.observed * (w if e.weighted else 1.0) for e in self.p.emissions]
+        if len(dims) > len(coefs):  # the transition rows: steps that depart a state
+            departs = (np.arange(self.mask.shape[1])[None, :] < (self.p.lengths - 1)[:, None])
+            coefs.append(departs.astype(float))
+        return [PenaltyTerm(label, D, coef) for (label, D), coef in zip(dims, coefs,
+                                                                        strict=True)]
+
+    def penalty_dims(self, K: int, params: dict | None = None) -> list[tuple[str, np.ndarray]]:
+        """(label, D) of each penalty term: the emissions', then the transition's."""
         if not self.penalised:
             return []
-        terms = []
-        for i, e in enumerate(self.p.emissions):
-            coef = e.observed * (w if e.weighted else 1.0)
-            D = (np.full(K, float(e.n_free())) if params is None
+        dims = [(e.role, np.full(K, float(e.n_free())) if params is None
                  else e.state_dims(params["emissions"][i], K))
-            terms.append(PenaltyTerm(e.role, D, coef))
+                for i, e in enumerate(self.p.emissions)]
         D_trans = self.p.transition.n_free_per_state(K)
         if D_trans:
-            departs = (np.arange(self.mask.shape[1])[None, :] < (self.p.lengths - 1)[:, None])
-            terms.append(PenaltyTerm("transition", np.full(K, float(D_trans)),
-                                     departs.astype(float)))
-        return terms
+            dims.append(("transition", np.full(K, float(D_trans))))
+        return dims
 
     def global_penalty(self, K: int) -> float:
         if not self.penalised:
@@ -254,12 +261,9 @@ class Engine:
 
     def mstep(self, states, q, w, trans_stats, previous) -> dict:
         values = self.p.values[states]
-        emissions = []
-        shrink = self.opt.shrink_threshold if self.penalised else 0.0  # inner components
-        for i, e in enumerate(self.p.emissions):
-            weights = q * w[..., None] if e.weighted else q
-            prev = previous["emissions"][i] if previous is not None else None
-            emissions.append(e.mstep(weights, values, prev, self.penalised, shrink))
+        emissions = [self.emission_mstep(i, q, w, values,
+                                         previous["emissions"][i] if previous else None)
+                     for i in range(len(self.p.emissions))]
         if trans_stats is None:
             transition = previous["transition"] if previous is not None else \
                 self.p.transition.init_params(len(states), values)
@@ -267,8 +271,23 @@ class Engine:
             transition = self.p.transition.mstep(trans_stats, values)
         prev_init = previous["initial"] if previous is not None else \
             self.p.initial.init_params(len(states), states)
-        initial = self.p.initial.mstep(q[:, 0].sum(axis=0), prev_init)
+        initial = self.p.initial.mstep(self.first_steps(q), prev_init)
         return {"emissions": emissions, "transition": transition, "initial": initial}
+
+    def emission_mstep(self, i: int, q, w, values, previous) -> dict:
+        """Emission i's M-step: weights q, or w q for a policy."""
+        e = self.p.emissions[i]
+        shrink = self.opt.shrink_threshold if self.penalised else 0.0  # inner components
+        weights = q * w[..., None] if e.weighted else q
+        return e.mstep(weights, values, previous, self.penalised, shrink)
+
+    def first_steps(self, q) -> np.ndarray:
+        """sum_i q[i, 0, k], the initial distribution's statistic."""
+        return q[:, 0].sum(axis=0)
+
+    def occupancy(self, q) -> np.ndarray:
+        """(K,) expected steps in each state."""
+        return q.sum(axis=(0, 1))
 
     def expected_log_star(self, q, logs, w, trans_stats, params) -> float:
         """E_q[log p*] at `params`, from the posterior and the transition statistics."""
@@ -281,11 +300,18 @@ class Engine:
         inner = sum(e.inner_penalty(pe) for e, pe in zip(self.p.emissions, params["emissions"],
                                                          strict=True)) if self.penalised else 0
         return (self.expected_log_star(q, logs, w, trans_stats, params) + entropy
-                - penalty(self.penalty_terms(K, w, params), q) - self.global_penalty(K) - inner)
+                - self.penalty(K, w, params, q) - self.global_penalty(K) - inner)
+
+    def penalty(self, K: int, w, params, q) -> float:
+        """sum of (D_k / 2) log occupancy_k over the per-state terms."""
+        return penalty(self.penalty_terms(K, w, params), q)
 
     # ---- shrinkage and restriction ----------------------------------------------------------
-    def restrict(self, state: PathState, keep: np.ndarray, q: np.ndarray | None = None):
-        """The state set `keep` (positions into state.states), parameters restricted."""
+    def restrict(self, state: PathState, keep: np.ndarray, q=None, normalised: bool = False):
+        """The state set `keep` (positions into state.states), parameters restricted.
+
+        `q` (default state.q) is the posterior to restrict, or with `normalised` the
+        posterior already restricted to `keep`."""
         p = self.p
         params = {
             "emissions": [e.restrict(pe, keep) for e, pe in zip(p.emissions,
@@ -294,15 +320,20 @@ class Engine:
             "transition": p.transition.restrict(state.params["transition"], keep),
             "initial": p.initial.restrict(state.params["initial"], keep),
         }
-        # fancy indexing on the last axis leaves a transposed layout: keep q C-ordered, so
-        # that sums over it run in one order wherever the state travels (see `jobs`)
-        q = np.ascontiguousarray((state.q if q is None else q)[..., keep])
-        q = renormalise(q, self.mask)
+        q = state.q if q is None else q
+        if not normalised:
+            q = self.restricted_posterior(q, keep)
         return PathState(state.states[keep], params, q, None, -np.inf, False, state.n_iter,
                          list(state.history))
 
+    def restricted_posterior(self, q, keep: np.ndarray):
+        """q over the states `keep`, renormalised per step."""
+        # fancy indexing on the last axis leaves a transposed layout: keep q C-ordered, so
+        # that sums over it run in one order wherever the state travels (see `jobs`)
+        return renormalise(np.ascontiguousarray(q[..., keep]), self.mask)
+
     def _too_small(self, q) -> np.ndarray:
-        occ = q.sum(axis=(0, 1))
+        occ = self.occupancy(q)
         small = occ < self.opt.shrink_threshold * self.n_steps
         if small.all():
             small[np.argmax(occ)] = False
@@ -366,17 +397,42 @@ class Engine:
         """Initial posterior q(0) and the parameters of one M-step from it."""
         K = self.opt.max_states or len(self.p.values)
         states = np.arange(K)
-        q0 = initial_posterior(self.p, states, rng, self.init_method(restart))
+        q0 = self.initial_q(states, rng, self.init_method(restart))
         w = self.weights(states, q0)
         params = self.mstep(states, q0, w, None, None)
         return PathState(states, params, q0)
 
+    def initial_q(self, states, rng: np.random.Generator, method: str):
+        return initial_posterior(self.p, states, rng, method)
+
+    def unit_weights(self):
+        return self.mask.astype(float)
+
     def log_likelihood(self, state: PathState) -> float:
         """Plain observed-data log-likelihood: unweighted, unpenalised."""
         logs = self.emission_logs(state.states, state.params)
-        ones = self.mask.astype(float)
+        ones = self.unit_weights()
         *_, log_z = self.estep(state.states, state.params, logs, ones, state.q, penalise=False)
         return log_z
+
+    # ---- the posterior in search moves ----------------------------------------------------
+    def merged_posterior(self, q, k1: int, k2: int, keep: np.ndarray):
+        """q with state k2's mass given to k1, restricted to `keep` and renormalised."""
+        q = q.copy()
+        q[..., k1] += q[..., k2]
+        return renormalise(np.ascontiguousarray(q[..., keep]), self.mask)
+
+    def pair_gaps(self, q, logs) -> np.ndarray:
+        """(K, K) q-weighted mean |log f_k1 - log f_k2| over the steps either state uses."""
+        total = sum(logs)
+        K = q.shape[-1]
+        gaps = np.full((K, K), np.inf)
+        for k1 in range(K):
+            for k2 in range(k1 + 1, K):
+                weight = q[..., k1] + q[..., k2]
+                gaps[k1, k2] = (np.sum(weight * np.abs(total[..., k1] - total[..., k2]))
+                                / max(weight.sum(), 1e-300))
+        return gaps
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:

@@ -26,6 +26,8 @@ class Emission:
     weighted: bool  # the reward weight is an exponent on this factor (the policy)
     observed: np.ndarray  # (n, T) bool: steps this factor explains
     nested: bool = False  # has an inner latent variable: the hooks below differ
+    # the M-step is `solve` on sums of `partial` over the rows, so the data may be sharded
+    distributable: bool = False
 
     def n_free(self) -> int:
         """Free parameters per state (D of its wFIC penalty) for a fixed-size family."""
@@ -55,6 +57,22 @@ class Emission:
         E-step just run) and removes inner components whose weighted occupancy is below
         `shrink` times the total weight.
         """
+        raise NotImplementedError
+
+    def partial(self, weights: np.ndarray, values: np.ndarray, name: str, *args):
+        """This part of the data's contribution to the sum `solve` asks for by `name`."""
+        raise NotImplementedError
+
+    def solve(self, reduce, values: np.ndarray, previous: dict | None, floor) -> dict:
+        """The M-step from ``reduce(name, *args)``: `partial` summed over all parts."""
+        raise NotImplementedError
+
+    def column_sums(self) -> tuple[int, np.ndarray]:
+        """(rows, column sums) of the data explained: with `column_spread`, the spread
+        that sets the M-step's scale floor."""
+        raise NotImplementedError
+
+    def column_spread(self, mean: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
     def bound_log_density(self, params: dict, previous: dict, values: np.ndarray,

@@ -128,6 +128,8 @@ def inner_moves(engine: Engine, state: PathState) -> list[tuple[str, PathState]]
     w = engine.weights(state.states, state.q)
     out = []
     for i, e in enumerate(engine.p.emissions):
+        if not e.nested:  # only a family with an inner latent has inner moves
+            continue
         weights = state.q * w[..., None] if e.weighted else state.q
         for label, new in e.moves(state.params["emissions"][i], values, weights):
             params = dict(state.params)
@@ -145,13 +147,12 @@ def delete(engine: Engine, state: PathState, k: int) -> PathState:
 
 def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
     """Fuse k2 into k1 (the larger one keeps its value); emission parameters refitted."""
-    occ = state.q.sum(axis=(0, 1))
+    occ = engine.occupancy(state.q)
     if occ[k2] > occ[k1]:  # the state with more data keeps its value
         k1, k2 = k2, k1
-    q = state.q.copy()
-    q[..., k1] += q[..., k2]
     keep = np.array([j for j in range(state.K) if j != k2])
-    cand = engine.restrict(state, keep, q)
+    cand = engine.restrict(state, keep, engine.merged_posterior(state.q, k1, k2, keep),
+                           normalised=True)
     w = engine.weights(cand.states, cand.q)
     refit = engine.mstep(cand.states, cand.q, w, None, cand.params)
     cand.params["emissions"] = refit["emissions"]
@@ -161,14 +162,9 @@ def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
 def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, int]]:
     """The m state pairs whose emission log-densities differ least where either is used."""
     logs = state.logs or engine.emission_logs(state.states, state.params)
-    total = sum(logs)
-    q = state.q
-    scores = []
-    for k1, k2 in itertools.combinations(range(state.K), 2):
-        weight = q[..., k1] + q[..., k2]
-        gap = np.sum(weight * np.abs(total[..., k1] - total[..., k2])) / max(weight.sum(), 1e-300)
-        scores.append((gap, k1, k2))
-    scores.sort()
+    gaps = engine.pair_gaps(state.q, logs)
+    scores = sorted((gaps[k1, k2], k1, k2)
+                    for k1, k2 in itertools.combinations(range(state.K), 2))
     return [(k1, k2) for _, k1, k2 in scores[:m]]
 
 

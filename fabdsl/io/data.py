@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -53,6 +54,36 @@ class Dataset:
     @property
     def n_steps(self) -> int:
         return int(self.lengths.sum())
+
+    def sequences(self, idx: np.ndarray, label: str) -> Dataset:
+        """The sequences `idx` (sequences are independent, so a part of the data is rows),
+        padded to their own longest; `label` says which part, in messages."""
+        idx = np.asarray(idx)
+        T = int(self.lengths[idx].max()) if len(idx) else 1
+
+        def rows(a):
+            return None if a is None else a[idx, :T]
+
+        return dataclasses.replace(
+            self, observations=rows(self.observations), actions=rows(self.actions),
+            lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
+            features=rows(self.features), source=f"{self.source} ({label})")
+
+
+def concatenate(parts: list[Dataset], source: str) -> Dataset:
+    """The sequences of several data sets, in order, padded to a common length."""
+    T = max(p.max_length for p in parts)
+
+    def stack(key, fill):
+        arrays = [getattr(p, key) for p in parts]
+        if any(a is None for a in arrays):
+            return None
+        return np.concatenate([np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2),
+                                      constant_values=fill) for a in arrays])
+
+    return Dataset(stack("observations", np.nan), stack("actions", 0.0),
+                   np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
+                   stack("states", 0), source, stack("features", 0.0))
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
