@@ -20,7 +20,7 @@ from .compiler.model import CompiledModel, compile_model
 from .engine.fabps import Engine, FitOptions
 from .engine.search import run_search
 from .errors import FabdslError
-from .io.data import Dataset, dataset_from_arrays
+from .io.data import Dataset, concatenate, dataset_from_arrays
 from .io.data import load_data as _load_data
 from .io.modelfile import load_model_file
 from .io.params import params_from_json
@@ -39,18 +39,38 @@ def load_model(path_or_model: str | Path | Model) -> CompiledModel:
 
 
 def load_data(path_or_arrays, model) -> Dataset:
-    """Read a data file (or a dict of arrays) and validate it against the model."""
+    """Read a data file (or a dict of arrays) and validate it against the model.
+
+    A list of files is a data set in shards: each is validated (errors name the file)
+    and their sequences are taken in order."""
     model = load_model(model)
     if isinstance(path_or_arrays, Dataset):
         return path_or_arrays
     if isinstance(path_or_arrays, dict):
         return dataset_from_arrays(model, path_or_arrays)
+    if isinstance(path_or_arrays, (list, tuple)):
+        paths = _shard_paths(path_or_arrays)
+        if len(paths) == 1:
+            return _load_data(paths[0], model)
+        parts = [_load_data(p, model) for p in paths]
+        return concatenate(parts, f"data files {', '.join(map(str, paths))}")
     return _load_data(path_or_arrays, model)
+
+
+def _shard_paths(paths) -> list:
+    paths = list(paths) if isinstance(paths, (list, tuple)) else [paths]
+    if not paths:
+        raise FabdslError("no data files given")
+    bad = [p for p in paths if not isinstance(p, (str, Path))]
+    if bad:
+        raise FabdslError(f"data shards must be .npz file paths, got {type(bad[0]).__name__}")
+    return paths
 
 
 def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-        moves: bool = True, progress: Callable | None = None, **options) -> FitResult:
+        moves: bool = True, progress: Callable | None = None, dask=None,
+        **options) -> FitResult:
     """Fit by FABPS and select the number of states.
 
     Parameters
@@ -74,8 +94,20 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         Delete and merge moves after each converged FAB path (spec §4).
     progress
         Called with the current path state after every iteration.
+    dask
+        A Dask scheduler address or `distributed.Client`: `data` is then one or more .npz
+        files (shards of sequences) that the workers read, and the E-step and the M-step's
+        sums run beside the data (`fabdsl.engine.sharded`); the result equals the local
+        fit up to the order of additions. Needs the `dask` extra.
     """
     model = load_model(model)
+    if dask is not None:
+        if criterion in ("bic", "cv"):
+            raise FabdslError(f"criterion {criterion!r} is not available on a Dask cluster; "
+                              f"use wfic, fic or ml")
+        opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves,
+                        options)
+        return _fit_on_dask(model, _shard_paths(data), dask, opts, progress)
     data = load_data(data, model)
     if criterion in ("bic", "cv"):
         return _baseline(model, data, criterion, max_states, restarts, seed, max_iter, tol,
@@ -84,19 +116,61 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     bound = model.bind(data)
     started = time.perf_counter()
     outcome = run_search(bound, opts, progress)
+    log_lik = Engine(bound, FitOptions(criterion="ml")).log_likelihood(outcome.best)
+    return _result(model, opts, outcome, log_lik, time.perf_counter() - started,
+                   Engine(bound, opts),
+                   {"source": data.source, "n_sequences": data.n_sequences,
+                    "n_steps": data.n_steps, "max_length": data.max_length},
+                   q=outcome.best.q)
+
+
+def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult:
+    from .engine import dask_shards
+    from .engine.sharded import ShardedEngine
+
+    if opts.jobs > 1:
+        raise FabdslError("jobs > 1 with a Dask cluster: the cluster's workers run the "
+                          "shards in parallel; leave jobs at 1")
+    try:
+        client = dask_shards.connect(address)
+    except ImportError as exc:
+        raise FabdslError(str(exc)) from None
+    except OSError as exc:
+        raise FabdslError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    started = time.perf_counter()
+    shards, template, counts = dask_shards.open_shards(client, model, paths, opts)
+    try:
+        try:
+            engine = ShardedEngine(shards, template, opts, progress)
+        except ValueError as exc:
+            raise FabdslError(f"{model.where}: {exc}") from None
+        outcome = run_search(None, opts, progress, engine=engine)
+        best = outcome.best
+        log_lik = engine.log_likelihood(best)
+    finally:
+        shards.close()
+    facts = engine.facts
+    return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
+                   {"source": f"data files {', '.join(map(str, paths))} on Dask",
+                    "n_sequences": int(sum(counts)),
+                    "n_steps": int(sum(f["n_steps"] for f in facts)),
+                    "max_length": int(max(f["max_length"] for f in facts)),
+                    "shards": len(paths)},
+                   occupancy=best.q.occupancy)
+
+
+def _result(model, opts, outcome, log_lik, seconds, engine, data_info, q=None,
+            occupancy=None) -> FitResult:
     best = outcome.best
-    log_lik = Engine(bound, FitOptions(criterion="ml")).log_likelihood(best)
-    seconds = time.perf_counter() - started
     history = [h for h in best.history if "iteration" in h]
     events = [h for h in best.history if "iteration" not in h]
     return FitResult(
-        model=model, criterion=criterion, seed=seed, options=dataclasses.asdict(opts),
-        states=best.states, params=best.params, q=best.q, wfic=best.wfic,
-        converged=best.converged, n_iter=len(history), history=history, events=events,
-        restarts=outcome.restarts, train_log_likelihood=log_lik, seconds=seconds,
-        weights=_weights_info(model, Engine(bound, opts)),
-        data_info={"source": data.source, "n_sequences": data.n_sequences,
-                   "n_steps": data.n_steps, "max_length": data.max_length},
+        model=model, criterion=opts.criterion, seed=opts.seed,
+        options=dataclasses.asdict(opts), states=best.states, params=best.params, q=q,
+        wfic=best.wfic, converged=best.converged, n_iter=len(history), history=history,
+        events=events, restarts=outcome.restarts, train_log_likelihood=log_lik,
+        seconds=seconds, weights=_weights_info(model, engine), data_info=data_info,
+        occupancy_sums=occupancy,
     )
 
 

@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a model to data and select the number of states")
     p.add_argument("model", metavar="MODEL", help="model file (.py)")
-    p.add_argument("data", metavar="DATA", help="data file (.npz)")
+    p.add_argument("data", metavar="DATA", nargs="+",
+                   help="data file (.npz), or several: shards of sequences, taken in order")
     p.add_argument("--out", "-o", metavar="RESULT", help="write the result file (.json)")
     p.add_argument("--max-states", type=int, metavar="K", help="start from K states")
     p.add_argument("--criterion", choices=["wfic", "fic", "ml", "bic", "cv"], default="wfic",
@@ -80,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel", choices=["auto", "compiled", "numpy"], default="auto",
                    help="forward-backward: compiled (numba, the 'fast' extra), numpy, or "
                         "auto (compiled when numba is installed)")
+    p.add_argument("--dask", metavar="ADDRESS",
+                   help="run the E-step and the M-step's sums on this Dask scheduler "
+                        "(tcp://host:8786); the workers read the DATA shards, so the paths "
+                        "must be valid on them (the 'dask' extra)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress and no summary")
     p.set_defaults(run=run_fit)
 
@@ -170,10 +175,13 @@ def run_fit(args) -> int:
     if args.max_states is not None and args.max_states < 1:
         raise FabdslError(f"--max-states {args.max_states}: expected an integer of at least 1")
     model = api.load_model(args.model)
-    data = api.load_data(args.data, model)
+    # on a cluster the workers read the shards; here they are read and checked at once
+    data = args.data if args.dask else api.load_data(args.data, model)
     if args.out:
         _check_writable(args.out, "result file")
     extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}
+    if args.dask:
+        extra["dask"] = args.dask
     progress = None if args.quiet else Progress()
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,

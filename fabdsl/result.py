@@ -43,7 +43,7 @@ class FitResult:
     options: dict
     states: np.ndarray
     params: dict
-    q: np.ndarray = field(repr=False)
+    q: np.ndarray | None = field(repr=False)  # None when the posterior stayed on a cluster
     wfic: float
     converged: bool
     n_iter: int
@@ -55,6 +55,7 @@ class FitResult:
     weights: dict
     data_info: dict
     grid: list | None = None  # baselines (fabdsl.baselines): one entry per (K, J) fitted
+    occupancy_sums: np.ndarray | None = field(default=None, repr=False)  # without q
 
     @property
     def n_states(self) -> int:
@@ -66,7 +67,8 @@ class FitResult:
 
     @property
     def occupancy(self) -> np.ndarray:
-        return self.q.sum(axis=(0, 1))
+        """(K,) expected steps in each state."""
+        return self.q.sum(axis=(0, 1)) if self.q is not None else self.occupancy_sums
 
     def log_likelihood(self, data=None) -> float:
         """Observed-data log-likelihood of the fitted model on `data` (default: training data)."""

@@ -23,13 +23,15 @@ class SearchOutcome:
     moves: list = field(default_factory=list)  # accepted moves of the best restart
 
 
-def run_search(problem, options: FitOptions, progress=None) -> SearchOutcome:
+def run_search(problem, options: FitOptions, progress=None,
+               engine: Engine | None = None) -> SearchOutcome:
     """Best of `options.restarts` seeded FAB paths, each improved by moves.
 
     With ``options.jobs`` > 1 the restarts run in parallel when there are several, and
     otherwise the move candidates of each search round do; the outcome is the serial one.
+    `engine` (a `fabdsl.engine.sharded.ShardedEngine`, say) replaces ``Engine(problem)``.
     """
-    engine = Engine(problem, options, progress)
+    engine = engine or Engine(problem, options, progress)
     seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
     # BLAS threads never pay on K x K matrices, and idle OpenBLAS threads spin: measured,
     # they made L-BFGS M-steps 10 times and the compiled kernel 2 times slower when the

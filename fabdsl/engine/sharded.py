@@ -103,9 +103,12 @@ class ShardWorker:
                               opts.tau, self.p.data.source, self.first_sequence)
 
     def weights(self, q, states, constants):
+        """The weights, and the penalty terms' occupancies of q under them (which the
+        next E-step's FAB factors need: one trip to the shards fewer)."""
         opts = self.p.weight_options
-        return apply_weights(self.engine.reward_to_go(states, q), self.p.mask, opts.transform,
-                             opts.normalise, opts.tau, constants)
+        w = apply_weights(self.engine.reward_to_go(states, q), self.p.mask, opts.transform,
+                          opts.normalise, opts.tau, constants)
+        return w, self.occupancies(q, w, q.shape[-1])
 
     def unit_weights(self):
         return self.p.mask.astype(float)
@@ -248,7 +251,9 @@ class ShardedEngine(Engine):
         per = [(h,) for h in q.handles]
         summaries = self.shards.gather(self.shards.run("weight_summary", per, states))
         constants = combine_summaries(summaries, self.p.weight_options.tau)
-        w = Parts(self.shards.run("weights", per, states, constants))
+        handles, occ = self.shards.run_split("weights", per, states, constants)
+        w = Parts(handles)
+        q.term_occ, q.term_weights = tree_sum(occ), w
         if not self.p.reward_depends_on_state:
             self._fixed_w = w
         return w

@@ -5,9 +5,9 @@ A model file is Python code and runs when loaded; load only files you trust.
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 import traceback
+import types
 from pathlib import Path
 
 from ..errors import FabdslError, ModelError
@@ -16,8 +16,6 @@ from ..language.model import Model
 
 def load_model_file(path: str | Path):
     """Import `path` and compile the one `Model` it declares at module level."""
-    from ..compiler.model import compile_model
-
     path = Path(path)
     where = f"model file {path}"
     if not path.exists():
@@ -28,19 +26,27 @@ def load_model_file(path: str | Path):
         source = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ModelError(f"{where}: cannot be read as UTF-8 Python source ({exc})") from None
-    name = f"_fabdsl_model_{abs(hash(str(path.resolve())))}"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
+    return load_model_source(source, where, path)
+
+
+def load_model_source(source: str, where: str, path: str | Path | None = None):
+    """Run a model file's text (read from `path`, if given) and compile its one `Model`.
+
+    A cluster worker rebuilds a model this way from the text the coordinator read."""
+    from ..compiler.model import compile_model
+
+    here = str(Path(path).resolve()) if path is not None else where
+    name = f"_fabdsl_model_{abs(hash(here))}"
+    module = types.ModuleType(name)
+    module.__file__ = here
     try:
         sys.modules[name] = module
-        spec.loader.exec_module(module)
+        exec(compile(source, here, "exec"), module.__dict__)
     except FabdslError as exc:
         raise ModelError(f"{where}: {exc}") from None
     except Exception as exc:
         tb = traceback.extract_tb(exc.__traceback__)
-        here = str(path.resolve())
-        line = next((f.lineno for f in reversed(tb)
-                     if str(Path(f.filename).resolve()) == here), None)
+        line = next((f.lineno for f in reversed(tb) if f.filename == here), None)
         at = f" (line {line})" if line else ""
         raise ModelError(
             f"{where} failed to import{at}: {type(exc).__name__}: {exc}"
