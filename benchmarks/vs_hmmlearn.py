@@ -16,6 +16,13 @@ For each path, the median over repeats of the seconds per E-step and per EM iter
   compiled forward-backward kernel and the numpy emissions the compiler generated.
   The fused path is a hand-written kernel for this one family; the engine path is what
   a user's model gets.
+- fabdsl generated fused: the same declaration, with the fused kernel numba compiles from
+  the family's sympy expressions (fabdsl.compiler.fused, engine.fb_fused): one pass that
+  evaluates the generated log-density and reduces the posteriors to the closed-form
+  M-step's statistics (centred at the current means) for the E-step; for the iteration,
+  that plus the family's own M-step on those sums (``CompiledFamily.solve``) and the
+  bound transition's and initial distribution's M-steps. Generation and compilation are
+  done before timing (no disk cache: printed separately).
 
 Every path's log-likelihood at the preset parameters is checked against hmmlearn's (scaling)
 to 1e-8 relative, and the parameters after one iteration are compared. Then the peak memory
@@ -213,6 +220,7 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
                     repeats, budget)
         rows.append({"path": name, **r})
     rows.append(engine_row(x, lengths, params, repeats, budget))
+    rows.append(generated_row(x, lengths, params, repeats, budget))
     return rows
 
 
@@ -253,6 +261,52 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     return {"path": "fabdsl engine", "estep": float(np.median(e_times)),
             "iter": float(np.median(it_times)), "runs": len(e_times), "ll": float(log_z),
             "params": new}
+
+
+def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
+                  budget: float) -> dict:
+    """The fused kernel generated from the Gaussian HMM declaration, from the preset."""
+    import fabdsl as fd
+    from fabdsl.compiler import fused
+
+    m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
+    o = m.observation(fd.Real())
+    m.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
+    m.transition(fd.Tabular())
+    m.initial(fd.Learned())
+    model = fd.load_model(m)
+    bound = model.bind(fd.load_data({"observations": x, "lengths": lengths}, model))
+    emission = bound.emissions[0]
+    fam = emission.fam
+    data = bound.data.observations
+    values = bound.values[:K]
+    start = {"emissions": [{"loc": params["means"][:, None],
+                            "scale": params["sds"][:, None]}],
+             "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
+
+    def estep(p):
+        pe = p["emissions"][0]
+        centres = pe["loc"]  # any centre is exact; near the means, well conditioned
+        r = fused.fused_estep(fam, data, lengths, values, pe,
+                              bound.initial.log_probs(p["initial"]),
+                              p["transition"]["probs"], centres=centres)
+        return float(r.log_z.sum()), (r, centres, p)
+
+    def mstep_fn(out):
+        r, centres, p = out
+        em = fused.closed_form_params(fam, r, values, centres, p["emissions"][0],
+                                      emission.floor)
+        trans = bound.transition.mstep(r.counts, values)
+        init = bound.initial.mstep(r.first[None], p["initial"])
+        return {"p0": init["probs"], "A": trans["probs"][0], "means": em["loc"][:, 0],
+                "sds": em["scale"][:, 0]}
+
+    t0 = time.perf_counter()
+    mstep_fn(estep(start)[1])  # generation, and numba compiling this case's mode
+    print(f"fabdsl generated fused, {x.shape[0]} x {x.shape[1]}: code generation and "
+          f"compilation {time.perf_counter() - t0:.1f} s (not timed below)")
+    r = measure(estep, mstep_fn, start, repeats, budget)
+    return {"path": "fabdsl generated fused", **r}
 
 
 def print_case(n: int, T: int, rows: list[dict]) -> bool:

@@ -1,0 +1,512 @@
+"""Generate numba scalar functions from a family's sympy expressions, for the fused E-step.
+
+The fused forward-backward (:mod:`fabdsl.engine.fb_fused`) evaluates the emission
+log-density inside its passes and reduces the posteriors to the M-step's sufficient
+statistics as they are formed, so no (n, T, K) array is written. It knows no family: it
+calls two jitted scalar functions generated here from the compiled family,
+
+- ``logpdf(xs, t, coef, k) -> float``: the log-density of row t of a sequence's data xs
+  (T, width) for state k, summed over the row's entries;
+- ``stats(xs, t, coef, k, g, out)``: ``out[m, w, k] += g * h_m(xs[t, w])`` for every
+  statistic h_m of the closed-form M-step (on centred data when the M-step is centred).
+
+In both, everything that does not depend on the data value (the state value, the free
+parameters, the centre, and every subexpression of them alone) is hoisted into per-state
+coefficients ``coef[j, w, k]``, (D, width, K), computed once per E-step in numpy from the
+same sympy expressions (:meth:`FusedFamily.coefficients`,
+:meth:`FusedFamily.stat_coefficients`). The state is the last axis, and the width a
+literal of the generated code, so that once the kernel's loop over states has the call
+inlined it is a contiguous, vectorised loop (a (K, D, width) layout with a row view per
+state measured 1.7x slower on the emission loop, an unknown width 9x). The per-step code
+is then a few multiply-adds: for a Normal ``c0 + c1 (x + c2)^2`` instead of a logarithm
+and a division per step and state, and special functions of the parameters alone
+(``loggamma(alpha)``) need no numba implementation.
+
+On top of the generated functions: `fused_estep` runs one pass for a family (coefficients
+built, kernel called); `closed_form_params` hands its sums to the family's own M-step
+(``CompiledFamily.solve``) through `FusedSums`; `weighted_means` gives the centres for the
+next pass of a centred family.
+
+numba is optional (the ``fast`` extra); it is imported on the first generation, never at
+import. A family that cannot be fused (a numerical M-step, a function numba lacks in a
+data-dependent part, a mixture or linear-Gaussian family) raises `NotFusableError`, a
+`NotImplementedError`, whose message says why; :func:`try_fused_functions` returns None
+instead, for callers that fall back to the numpy path.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import sympy as sp
+from sympy.printing.pycode import PythonCodePrinter
+
+from .symbolic import broadcast, lambdify
+
+_lock = threading.Lock()
+_cache: dict[str, FusedFamily] = {}  # generated functions, by the family's expressions
+# the same, by family object: the key (sympy srepr) takes milliseconds, an E-step on small
+# data less
+_by_family: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+class NotFusableError(NotImplementedError):
+    """The family cannot be evaluated by the fused kernel; the message says why."""
+
+
+@dataclass(frozen=True)
+class FusedFamily:
+    """The jitted scalar functions of one family and how to build their coefficients.
+
+    Attributes
+    ----------
+    width : int
+        Data entries per row.
+    logpdf : numba dispatcher
+        ``logpdf(xs, t, coef, k) -> float`` with xs (T, width) and coef (n_coef, width, K)
+        C-contiguous float64: state k's log-density of row t.
+    stats : numba dispatcher or None
+        ``stats(xs, t, coef, k, g, out)`` adds ``g * h_m`` to ``out[m, w, k]`` (out is
+        (n_stats, width, K)), coef (n_stat_coef, width, K); None without free
+        parameters.
+    n_coef, n_stats, n_stat_coef : int
+        Coefficient rows of logpdf, statistics accumulated, coefficient rows of stats.
+    n_mstep_stats : int
+        The first statistics, the S_m of ``ClosedFormMStep.S`` in order.
+    centred : bool
+        The M-step's statistics are of data centred per state (``ClosedFormMStep.centred``);
+        then one more statistic follows them, the data itself (``sum q x``, see
+        `weighted_means`).
+    source : str
+        The generated Python source of both functions.
+    """
+
+    width: int
+    logpdf: Callable
+    stats: Callable | None
+    n_coef: int
+    n_stats: int
+    n_mstep_stats: int
+    n_stat_coef: int
+    centred: bool
+    source: str
+    _coef_fn: Callable
+    _stat_coef_fn: Callable | None
+
+    def coefficients(self, fam, values: np.ndarray, params: dict) -> np.ndarray:
+        """Per-state coefficients of `logpdf`.
+
+        Parameters
+        ----------
+        fam : CompiledFamily
+            The family these functions were generated from.
+        values : (K,) float
+            State values.
+        params : dict
+            The family's free parameters, arrays with the state first (as
+            ``CompiledFamily.symbol_arrays`` takes them); ignored without free parameters.
+
+        Returns
+        -------
+        (n_coef, width, K) float, C-contiguous.
+        """
+        values = np.asarray(values, dtype=float)
+        K = len(values)
+        arrays = fam.symbol_arrays(params) if fam.free else []
+        return _evaluate(self._coef_fn, self.n_coef, [values[:, None], *arrays],
+                         (K, self.width))
+
+    def stat_coefficients(self, values: np.ndarray, centres: np.ndarray | None = None
+                          ) -> np.ndarray:
+        """Per-state coefficients of `stats`.
+
+        Parameters
+        ----------
+        values : (K,) float
+            State values.
+        centres : (K, width) float, optional
+            The centre c_k of each state's data when the statistics are centred (any value
+            gives statistics the closed-form roots accept; the state's weighted mean keeps
+            them well conditioned). Ignored, and may be None, when they are not.
+
+        Returns
+        -------
+        (n_stat_coef, width, K) float, C-contiguous.
+        """
+        if self._stat_coef_fn is None:
+            raise ValueError("the family has no free parameters, hence no statistics")
+        values = np.asarray(values, dtype=float)
+        K = len(values)
+        if centres is None:
+            if self.centred:
+                raise ValueError("centred statistics need the centres (K, width)")
+            centres = np.zeros((K, self.width))
+        centres = np.asarray(centres, dtype=float)
+        if centres.shape != (K, self.width):
+            raise ValueError(f"centres need shape ({K}, {self.width}), got {centres.shape}")
+        return _evaluate(self._stat_coef_fn, self.n_stat_coef, [values[:, None], centres],
+                         (K, self.width))
+
+
+def _evaluate(fn, count: int, args: list, shape: tuple[int, int]) -> np.ndarray:
+    K, width = shape
+    if count == 0:
+        return np.zeros((0, width, K))
+    with np.errstate(all="ignore"):  # an infeasible parameter gives NaN, as the numpy path
+        cols = [broadcast(v, shape).T for v in fn(*args)]
+    return np.ascontiguousarray(np.stack(cols), dtype=np.float64)
+
+
+# --- hoisting: data-free subexpressions become coefficients ---------------------------------
+
+
+class _Hoister:
+    """Replace every maximal subexpression free of the data symbol by a coefficient symbol.
+
+    Terms of a sum and factors of a product that are free of the data are merged into one
+    coefficient first, so ``-log(scale) - log(2 pi) / 2`` is one number per state.
+    """
+
+    def __init__(self, x: sp.Symbol, prefix: str):
+        self.x = x
+        self.prefix = prefix
+        self.table: dict[sp.Expr, sp.Symbol] = {}
+
+    def coefficient(self, expr: sp.Expr) -> sp.Expr:
+        if expr.is_Number:
+            return expr
+        if expr not in self.table:
+            self.table[expr] = sp.Symbol(f"{self.prefix}{len(self.table)}", real=True)
+        return self.table[expr]
+
+    def __call__(self, expr):
+        if self.x not in expr.free_symbols:
+            # conditions stay as they are: the final check reports any left over
+            return self.coefficient(expr) if isinstance(expr, sp.Expr) else expr
+        if expr == self.x:
+            return expr
+        if isinstance(expr, (sp.Add, sp.Mul)):
+            free = [a for a in expr.args if self.x not in a.free_symbols]
+            rest = [self(a) for a in expr.args if self.x in a.free_symbols]
+            if free:
+                rest.append(self.coefficient(expr.func(*free)))
+            return expr.func(*rest)
+        return expr.func(*[self(a) for a in expr.args])
+
+
+def _hoist(exprs: list[sp.Expr], x: sp.Symbol, prefix: str, what: str):
+    """(data parts in x and coefficient symbols, coefficient expressions in order)."""
+    hoister = _Hoister(x, prefix)
+    parts = [hoister(sp.sympify(e)) for e in exprs]
+    symbols = list(hoister.table.values())
+    allowed = {x, *symbols}
+    for p in parts:
+        extra = p.free_symbols - allowed
+        if extra:
+            raise NotFusableError(
+                f"{what}: the data-dependent part {p} keeps the symbols "
+                f"{sorted(map(str, extra))} inside a condition or construct that cannot be "
+                f"evaluated once per state"
+            )
+    return parts, symbols, list(hoister.table)
+
+
+# --- code generation ------------------------------------------------------------------------
+
+
+def _print(printer: PythonCodePrinter, expr, what: str) -> str:
+    try:
+        return printer.doprint(expr)
+    except Exception as exc:  # sympy's printer: an unsupported function
+        reason = (str(exc).splitlines() or [""])[0]
+        raise NotFusableError(f"{what}: {expr} has no Python math equivalent ({reason})"
+                              ) from None
+
+
+def _body(exprs: list[sp.Expr], coefs: list[sp.Symbol], targets: list[str], x: sp.Symbol,
+          what: str) -> list[str]:
+    """Loop body over one data entry w: load x and the coefficients, cse, then `targets`."""
+    printer = PythonCodePrinter({"strict": True, "fully_qualified_modules": True})
+    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
+    lines = [f"        {x.name} = xs[t, w]"]
+    used = set().union(*(e.free_symbols for e in reduced),
+                       *(v.free_symbols for _, v in temps)) if exprs else set()
+    lines += [f"        {c.name} = cr[{j}, w, k]" for j, c in enumerate(coefs) if c in used]
+    lines += [f"        {t.name} = {_print(printer, v, what)}" for t, v in temps]
+    lines += [target.format(_print(printer, e, what))
+              for target, e in zip(targets, reduced, strict=True)]
+    return lines
+
+
+def _source(logpdf_parts, logpdf_coefs, stat_parts, stat_coefs, x, width: int,
+            where: str) -> str:
+    loop = f"    for w in range({width}):"
+    lines = ["def logpdf(xs, t, cr, k):", "    total = 0.0", loop]
+    lines += _body(logpdf_parts, logpdf_coefs, ["        total += {}"], x,
+                   f"{where}: log-density")
+    lines += ["    return total", ""]
+    if stat_parts is not None:
+        lines += ["def stats(xs, t, cr, k, g, out):", loop]
+        lines += _body(stat_parts, stat_coefs,
+                       [f"        out[{m}, w, k] += g * ({{}})" for m in range(len(stat_parts))],
+                       x, f"{where}: statistics")
+        lines += ["    return", ""]
+    return "\n".join(lines)
+
+
+def _jit(source: str, width: int, n_coef: int, n_stats: int, n_stat_coef: int, where: str):
+    """exec the source, njit both functions and compile them now, on the kernel's types.
+
+    Compiling here (not at the kernel's first call) turns an expression numba cannot type
+    into a `NotFusableError` the caller can act on.
+    """
+    import math
+
+    import numba
+
+    namespace: dict = {"math": math}
+    exec(compile(source, f"<fabdsl fused {where}>", "exec"), namespace)  # noqa: S102
+    # "contract": fused multiply-adds only (rounding); no assumption of finite values
+    jit = numba.njit(nogil=True, fastmath={"contract"})
+    logpdf = jit(namespace["logpdf"])
+    stats = jit(namespace["stats"]) if "stats" in namespace else None
+    data = np.zeros((2, width))
+    try:
+        logpdf(data, 1, np.ones((n_coef, width, 2)), 1)
+        if stats is not None:
+            stats(data, 1, np.ones((n_stat_coef, width, 2)), 1, 0.5,
+                  np.zeros((n_stats, width, 2)))
+    except Exception as exc:  # numba's typing and lowering errors have no common base
+        reason = (str(exc).strip().splitlines() or [""])[0]
+        raise NotFusableError(
+            f"{where}: numba cannot compile the generated code ({type(exc).__name__}: "
+            f"{reason})\n{source}"
+        ) from None
+    return logpdf, stats
+
+
+def _key(fam) -> str:
+    mstep = fam.mstep
+    stats = None if mstep is None else (tuple(sp.srepr(h) for h in mstep.stats), mstep.centred)
+    return repr((sp.srepr(fam.expr), sp.srepr(fam.x), sp.srepr(fam.s),
+                 sp.srepr(fam.centre), [sp.srepr(sym) for sym in fam.param_symbols],
+                 fam.width, stats))
+
+
+def fused_functions(fam) -> FusedFamily:
+    """The fused kernel's scalar functions for a compiled plain family.
+
+    Parameters
+    ----------
+    fam : CompiledFamily
+        A plain family with a closed-form M-step, or with no free parameters.
+
+    Returns
+    -------
+    FusedFamily
+        Generated once per distinct family (its expressions) and process, then cached.
+
+    Raises
+    ------
+    NotFusableError
+        The family is not a plain family, its M-step is numerical, numba is not installed,
+        or a data-dependent part of its expressions has no numba implementation.
+    """
+    where = getattr(fam, "where", type(fam).__name__)
+    if not all(hasattr(fam, a) for a in ("expr", "x", "s", "param_symbols", "mstep")):
+        raise NotFusableError(f"{where}: {type(fam).__name__} is not a plain family")
+    mstep = fam.mstep
+    if mstep is not None and getattr(mstep, "kind", None) != "closed-form":
+        reason = getattr(mstep, "reason", "")
+        raise NotFusableError(
+            f"{where}: the M-step of {fam.family.name} is {mstep.kind}"
+            + (f" ({reason})" if reason else "")
+            + "; the fused kernel reduces posteriors to closed-form statistics only"
+        )
+    known = _by_family.get(fam)
+    if known is not None:
+        return known
+    from ..engine import fb_compiled
+
+    if not fb_compiled.available():
+        raise NotFusableError("the fused kernel needs numba (pip install 'fabdsl[fast]')")
+    key = _key(fam)
+    with _lock:
+        if key not in _cache:
+            _cache[key] = _generate(fam, where)
+        _by_family[fam] = _cache[key]
+        return _cache[key]
+
+
+def try_fused_functions(fam) -> FusedFamily | None:
+    """`fused_functions`, or None where the family cannot be fused."""
+    try:
+        return fused_functions(fam)
+    except NotFusableError:
+        return None
+
+
+def _generate(fam, where: str) -> FusedFamily:
+    x, s = fam.x, fam.s
+    logpdf_parts, logpdf_coefs, logpdf_exprs = _hoist([fam.expr], x, "_c",
+                                                      f"{where}: log-density")
+    coef_fn = lambdify([s, *fam.param_symbols], logpdf_exprs)
+    mstep = fam.mstep
+    stat_parts = stat_coefs = stat_fn = None
+    n_stats = n_stat_coef = n_mstep = 0
+    centred = False
+    if mstep is not None:
+        centred = bool(mstep.centred)
+        # centred statistics are of y = x - c: the centre is hoisted like a parameter
+        stats = [sp.sympify(h).subs(x, x - fam.centre) if centred else sp.sympify(h)
+                 for h in mstep.stats]
+        n_mstep = len(stats)
+        if centred:
+            stats.append(x)  # sum q x: the weighted means, to centre the next pass at
+        stat_parts, stat_coefs, stat_exprs = _hoist(stats, x, "_d", f"{where}: statistics")
+        stat_fn = lambdify([s, fam.centre], stat_exprs)
+        n_stats, n_stat_coef = len(stat_parts), len(stat_coefs)
+    source = _source(logpdf_parts, logpdf_coefs, stat_parts, stat_coefs, x, fam.width, where)
+    logpdf, stats_jit = _jit(source, fam.width, len(logpdf_coefs), n_stats, n_stat_coef,
+                             where)
+    return FusedFamily(fam.width, logpdf, stats_jit, len(logpdf_coefs), n_stats, n_mstep,
+                       n_stat_coef, centred, source, coef_fn, stat_fn)
+
+
+# --- a whole E-step, and the M-step from its sums --------------------------------------------
+
+
+def fused_estep(fam, x: np.ndarray, lengths: np.ndarray, values: np.ndarray, params: dict,
+                log_p0: np.ndarray, A: np.ndarray, index: np.ndarray | None = None, *,
+                centres: np.ndarray | None = None, log_term: np.ndarray | None = None,
+                depart_term: np.ndarray | None = None, observed: np.ndarray | None = None,
+                pair_counts: bool = True, return_q: bool = False):
+    """One fused forward-backward pass of a family's emission, with its statistics.
+
+    Parameters
+    ----------
+    fam : CompiledFamily
+        The emission's family (see `fused_functions` for which can be fused).
+    x : (n, T, width) float
+        Its data column; NaN rows are missing.
+    lengths, log_p0, A, index, log_term, depart_term, observed, pair_counts, return_q
+        As for :func:`fabdsl.engine.fb_fused.fused_forward_backward`.
+    values : (K,) float
+        State values.
+    params : dict
+        The family's free parameters (arrays with the state first).
+    centres : (K, width) float, optional
+        Required when the M-step is centred: where to centre each state's statistics. Any
+        value is exact; near the state's weighted mean they are well conditioned (the
+        previous pass's, `weighted_means`, or a location parameter).
+
+    Returns
+    -------
+    fabdsl.engine.fb_fused.FusedResult
+        ``stats[m]`` for m < ``n_mstep_stats`` is S_m of ``fam.mstep.S``, taken at
+        `centres` if centred; then (centred only) the weighted data sums.
+    """
+    from ..engine.fb_fused import fused_forward_backward
+
+    fused = fused_functions(fam)
+    coef = fused.coefficients(fam, values, params)
+    kwargs = {}
+    if fused.stats is not None:
+        if fused.centred and centres is None:
+            raise ValueError(f"{fam.where}: the statistics are centred; pass the centres")
+        kwargs = {"stats": fused.stats, "stat_coef": fused.stat_coefficients(values, centres),
+                  "n_stats": fused.n_stats}
+    return fused_forward_backward(x, lengths, fused.logpdf, coef, log_p0, A, index,
+                                  log_term=log_term, depart_term=depart_term,
+                                  observed=observed, pair_counts=pair_counts,
+                                  return_q=return_q, **kwargs)
+
+
+def weighted_means(fam, result, fallback: np.ndarray) -> np.ndarray:
+    """(K, width) posterior-weighted data means of a centred family's fused pass.
+
+    States without observed weight get `fallback`'s rows. These are the centres
+    ``ClosedFormMStep`` would use for this pass's posterior; for the next pass they are
+    one iteration old, which changes nothing but the conditioning.
+    """
+    fused = fused_functions(fam)
+    if not fused.centred:
+        raise ValueError(f"{fam.where}: the statistics are not centred")
+    total = result.observed_occupancy[:, None]
+    sums = result.stats[fused.n_mstep_stats]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, sums / np.where(total > 0, total, 1.0), fallback)
+
+
+class FusedSums:
+    """``reduce(name, *args)`` for ``CompiledFamily.solve``, from one fused pass.
+
+    `solve` asks for the sums of the family's ``partial``: "centres" (each state's weight
+    and weighted data sum, whose ratio is where the statistics are centred) and then
+    "statistics" at those centres. The pass took its statistics at centres fixed before
+    it, so "centres" returns sums whose ratio is those centres (any centre gives the exact
+    M-step; see `fused_estep`), and "statistics" checks that it is asked for them.
+    """
+
+    def __init__(self, fam, result, centres: np.ndarray | None):
+        self.fused = fused_functions(fam)
+        self.result = result
+        K = len(result.occupancy)
+        self.centres = np.zeros((K, fam.width)) if centres is None else np.asarray(centres)
+        self.where = fam.where
+
+    def __call__(self, name: str, *args):
+        total = self.result.observed_occupancy
+        if name == "centres":
+            return total, total[:, None] * self.centres
+        if name == "statistics":
+            asked = np.asarray(args[0]) if args else np.zeros_like(self.centres)
+            used = np.broadcast_to(total[:, None] > 1e-250, asked.shape)
+            scale = np.maximum(np.abs(self.centres), 1.0)
+            if self.fused.centred and np.any(np.abs(asked - self.centres)[used]
+                                             > 1e-12 * scale[used]):
+                raise ValueError(f"{self.where}: statistics asked for at other centres than "
+                                 f"the fused pass took them at")
+            return list(self.result.stats[: self.fused.n_mstep_stats])
+        raise ValueError(
+            f"{self.where}: the fused pass has no sum {name!r} (the M-step from fused "
+            f"statistics needs the previous parameters)"
+        )
+
+
+def closed_form_params(fam, result, values: np.ndarray, centres: np.ndarray | None,
+                       previous: dict, floor) -> dict:
+    """The family's own M-step (``CompiledFamily.solve``) on the sums of one fused pass.
+
+    Parameters
+    ----------
+    fam : CompiledFamily
+        A family with a closed-form M-step (or none: then ``{}``).
+    result : FusedResult
+        Of `fused_estep` on this family.
+    values : (K,) float
+        State values.
+    centres : (K, width) float or None
+        The centres passed to `fused_estep` (None if the statistics are not centred).
+    previous : dict
+        The current parameters, kept where a state has no usable root.
+    floor : float or (width,) float
+        Floor of positive parameters (``FamilyEmission.floor``).
+
+    Returns
+    -------
+    dict
+        The new free parameters, arrays with the state first: what ``fam.fit`` returns for
+        the same posterior.
+    """
+    if fam.mstep is None:
+        return {}
+    if previous is None:
+        raise ValueError(f"{fam.where}: the M-step from fused statistics needs the previous "
+                         f"parameters")
+    return fam.solve(FusedSums(fam, result, centres), np.asarray(values, dtype=float),
+                     previous, floor)
