@@ -23,6 +23,10 @@ For each path, the median over repeats of the seconds per E-step and per EM iter
   that plus the family's own M-step on those sums (``CompiledFamily.solve``) and the
   bound transition's and initial distribution's M-steps. Generation and compilation are
   done before timing (no disk cache: printed separately).
+- fabdsl engine (fused): `FusedEngine`, what `fd.fit` runs on this model from 2^18 steps
+  (or with ``kernel="fused"``): the generated fused pass as the E-step inside
+  `Engine.iterate`, the M-step from its sums and the exact criterion from them (the
+  M-step's objective plus a parameter-free statistic); the posterior is still written.
 
 Every path's log-likelihood at the preset parameters is checked against hmmlearn's (scaling)
 to 1e-8 relative, and the parameters after one iteration are compared. Then the peak memory
@@ -221,14 +225,17 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
         rows.append({"path": name, **r})
     rows.append(engine_row(x, lengths, params, repeats, budget))
     rows.append(generated_row(x, lengths, params, repeats, budget))
+    rows.append(engine_row(x, lengths, params, repeats, budget, fused=True))
     return rows
 
 
 def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
-               budget: float) -> dict:
-    """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters."""
+               budget: float, fused: bool = False) -> dict:
+    """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters;
+    with `fused`, the engine `fd.fit` picks on long data (`kernel="fused"`)."""
     import fabdsl as fd
     from fabdsl.engine.fabps import Engine, FitOptions, PathState
+    from fabdsl.engine.fused_engine import FusedEngine
 
     m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
     o = m.observation(fd.Real())
@@ -236,13 +243,19 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     m.transition(fd.Tabular())
     m.initial(fd.Learned())
     model = fd.load_model(m)
-    engine = Engine(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
-                    FitOptions(criterion="ml", kernel="compiled"))
+    kind = FusedEngine if fused else Engine
+    engine = kind(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
+                  FitOptions(criterion="ml", kernel="fused" if fused else "compiled"))
     states = np.arange(K)
     start = {"emissions": [{"loc": params["means"][:, None], "scale": params["sds"][:, None]}],
              "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
     q0 = np.zeros(x.shape + (K,))
     w = engine.weights(states, q0)
+    if fused:  # the numba compile of the generated kernel, once per process: not timed
+        t0 = time.perf_counter()
+        engine.iterate(PathState(states, start, q0), 1)
+        print(f"fabdsl engine (fused), {x.shape[0]} x {x.shape[1]}: generated kernel "
+              f"compiled in {time.perf_counter() - t0:.1f} s (not timed below)")
     e_times, it_times, spent = [], [], 0.0
     while len(e_times) < repeats and (not e_times or spent + it_times[-1] < budget):
         t0 = time.perf_counter()
@@ -258,7 +271,8 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     p = after.params
     new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],
            "means": p["emissions"][0]["loc"][:, 0], "sds": p["emissions"][0]["scale"][:, 0]}
-    return {"path": "fabdsl engine", "estep": float(np.median(e_times)),
+    return {"path": "fabdsl engine (fused)" if fused else "fabdsl engine",
+            "estep": float(np.median(e_times)),
             "iter": float(np.median(it_times)), "runs": len(e_times), "ll": float(log_z),
             "params": new}
 

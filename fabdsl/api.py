@@ -114,6 +114,13 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
                          progress, options)
     opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, options)
     bound = model.bind(data)
+    if opts.kernel == "fused":
+        from .engine.fused_engine import fusable
+
+        reason = fusable(bound)
+        if reason is not None:
+            raise FabdslError(f"{model.where}: kernel 'fused' is not available for this "
+                              f"model: {reason}")
     started = time.perf_counter()
     outcome = run_search(bound, opts, progress)
     log_lik = Engine(bound, FitOptions(criterion="ml")).log_likelihood(outcome.best)
@@ -131,6 +138,9 @@ def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult
     if opts.jobs > 1:
         raise FabdslError("jobs > 1 with a Dask cluster: the cluster's workers run the "
                           "shards in parallel; leave jobs at 1")
+    if opts.kernel == "fused":
+        raise FabdslError("kernel 'fused' is not available on a Dask cluster; the shards "
+                          "use the compiled kernel")
     try:
         client = dask_shards.connect(address)
     except ImportError as exc:

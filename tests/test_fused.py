@@ -326,7 +326,7 @@ def test_generated_code_hoists_parameter_terms():
     f = fused.fused_functions(gaussian_hmm_family())
     logpdf = f.source.split("def stats")[0]
     assert "math.log" not in logpdf and "/" not in logpdf
-    assert f.centred and f.n_stats == f.n_mstep_stats + 1
+    assert f.centred and f.n_stats == f.n_mstep_stats + 2  # + parameter-free part, + x
     assert fused.fused_functions(gaussian_hmm_family()) is f  # cached by its expressions
 
 

@@ -33,6 +33,7 @@ class FamilyEmission(Emission):
         self.role = fam.role
         self.weighted = weighted
         self.observed = mask & ~np.isnan(x).any(axis=-1)
+        self.column = x  # (n, T, width), for the fused E-step (no copy)
         self.x = x[self.observed]
         spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
         self.floor = floor_of(spread)
@@ -75,6 +76,42 @@ class FamilyEmission(Emission):
 
     def solve(self, reduce, values, previous, floor) -> dict:
         return self.fam.solve(reduce, values, previous, floor)
+
+    # ---- the fused E-step (fabdsl.engine.fused_engine) ----------------------------------
+    def fusable(self) -> bool:
+        from .fused import try_fused_functions
+
+        return self.fam.mstep is not None and self.fam.mstep.kind == "closed-form" and \
+            try_fused_functions(self.fam) is not None
+
+    def fused_pass(self, params, values, q_prev, lengths, log_p0, A, index, log_term,
+                   depart_term):
+        """One fused forward-backward at `params`: (posterior, the pass's sums)."""
+        from .fused import fused_estep, fused_functions
+
+        centres = None
+        if fused_functions(self.fam).centred:  # at q_prev's weighted means: well conditioned
+            w = self.rows(q_prev)
+            total = w.sum(axis=0)[:, None]
+            means = (w.T @ self.x) / np.where(total > 0, total, 1.0)
+            centres = np.where(total > 0, means, 0.0)
+        result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,
+                             centres=centres, log_term=log_term, depart_term=depart_term,
+                             observed=self.observed, return_q=True)
+        return result.q, (result, centres)
+
+    def fused_mstep(self, sums, values, previous) -> dict:
+        from .fused import closed_form_params
+
+        result, centres = sums
+        return closed_form_params(self.fam, result, values, centres, previous, self.floor)
+
+    def fused_expected(self, sums, values, params) -> float:
+        """sum q log f at `params`, q the fused pass's posterior."""
+        from .fused import expected_log_density
+
+        result, centres = sums
+        return expected_log_density(self.fam, result, values, centres, params)
 
     def column_sums(self) -> tuple[int, np.ndarray]:
         return len(self.x), self.x.sum(axis=0)

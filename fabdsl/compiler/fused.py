@@ -76,10 +76,13 @@ class FusedFamily:
     n_coef, n_stats, n_stat_coef : int
         Coefficient rows of logpdf, statistics accumulated, coefficient rows of stats.
     n_mstep_stats : int
-        The first statistics, the S_m of ``ClosedFormMStep.S`` in order.
+        The first statistics, the S_m of ``ClosedFormMStep.S`` in order. The next one is
+        the log-density's part free of the parameters (``sum q c(x, s)``), so that
+        ``E_q[log f]`` at any parameters is the M-step's objective plus it
+        (`expected_log_density`).
     centred : bool
         The M-step's statistics are of data centred per state (``ClosedFormMStep.centred``);
-        then one more statistic follows them, the data itself (``sum q x``, see
+        then one more statistic follows those, the data itself (``sum q x``, see
         `weighted_means`).
     source : str
         The generated Python source of both functions.
@@ -363,8 +366,8 @@ def _generate(fam, where: str) -> FusedFamily:
         centred = bool(mstep.centred)
         # centred statistics are of y = x - c: the centre is hoisted like a parameter
         stats = [sp.sympify(h).subs(x, x - fam.centre) if centred else sp.sympify(h)
-                 for h in mstep.stats]
-        n_mstep = len(stats)
+                 for h in [*mstep.stats, _parameter_free_part(fam, centred)]]
+        n_mstep = len(mstep.stats)
         if centred:
             stats.append(x)  # sum q x: the weighted means, to centre the next pass at
         stat_parts, stat_coefs, stat_exprs = _hoist(stats, x, "_d", f"{where}: statistics")
@@ -375,6 +378,17 @@ def _generate(fam, where: str) -> FusedFamily:
                              where)
     return FusedFamily(fam.width, logpdf, stats_jit, len(logpdf_coefs), n_stats, n_mstep,
                        n_stat_coef, centred, source, coef_fn, stat_fn)
+
+
+def _parameter_free_part(fam, centred: bool) -> sp.Expr:
+    """The terms of the log-density (in the M-step's data variable) free of every
+    parameter: what the M-step's objective, sum_m g_m(theta) S_m, leaves out."""
+    x = fam.x
+    expr = fam.expr.subs(x, x + fam.centre) if centred else fam.expr
+    params = set(fam.param_symbols) | ({fam.centre} if centred else set())
+    expanded = sp.expand(sp.expand_log(expr, force=True))
+    return sum((t for t in sp.Add.make_args(expanded) if not t.free_symbols & params),
+               sp.Integer(0))
 
 
 # --- a whole E-step, and the M-step from its sums --------------------------------------------
@@ -437,7 +451,7 @@ def weighted_means(fam, result, fallback: np.ndarray) -> np.ndarray:
     if not fused.centred:
         raise ValueError(f"{fam.where}: the statistics are not centred")
     total = result.observed_occupancy[:, None]
-    sums = result.stats[fused.n_mstep_stats]
+    sums = result.stats[fused.n_mstep_stats + 1]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, sums / np.where(total > 0, total, 1.0), fallback)
 
@@ -476,6 +490,24 @@ class FusedSums:
             f"{self.where}: the fused pass has no sum {name!r} (the M-step from fused "
             f"statistics needs the previous parameters)"
         )
+
+
+def expected_log_density(fam, result, values: np.ndarray, centres: np.ndarray | None,
+                         params: dict) -> float:
+    """sum_{i,t,k} q log f(x_{i,t} | state k) at `params`, with q the posterior of the
+    fused pass `result`: the M-step's objective on its statistics plus the
+    parameter-free statistic; no pass over the data."""
+    fused = fused_functions(fam)
+    mstep = fam.mstep
+    K = len(values)
+    stats = list(result.stats[: fused.n_mstep_stats])
+    if centres is None:
+        centres = np.zeros((K, fam.width))
+    with np.errstate(all="ignore"):
+        objective = broadcast(mstep._objective_fn(*stats, np.asarray(values, float)[:, None],
+                                                  centres, *fam.symbol_arrays(params)),
+                              (K, fam.width))
+    return float(np.sum(objective) + np.sum(result.stats[fused.n_mstep_stats]))
 
 
 def closed_form_params(fam, result, values: np.ndarray, centres: np.ndarray | None,

@@ -21,7 +21,7 @@ from .weights import reward_to_go, transform
 
 CRITERIA = ("wfic", "fic", "ml")
 INITS = ("auto", "kmeans", "random")
-KERNELS = ("auto", "compiled", "numpy")
+KERNELS = ("auto", "compiled", "numpy", "fused")
 
 
 @dataclass
@@ -44,8 +44,10 @@ class FitOptions:
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
     jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
-    # forward-backward: "compiled" (numba, the `fast` extra), "numpy", or "auto" (compiled
-    # when numba is installed); the two agree to rounding (tests/test_kernels.py)
+    # forward-backward: "compiled" (numba, the `fast` extra), "numpy", "fused" (the
+    # log-density and M-step statistics inside the compiled pass, for a model with one
+    # closed-form emission: `fused_engine`), or "auto" (compiled when numba is installed,
+    # fused on long data where possible); all agree to rounding (tests/test_kernels.py)
     kernel: str = "auto"
 
     def __post_init__(self):
@@ -55,8 +57,8 @@ class FitOptions:
             raise ValueError(f"init {self.init!r}: expected one of {', '.join(INITS)}")
         if self.kernel not in KERNELS:
             raise ValueError(f"kernel {self.kernel!r}: expected one of {', '.join(KERNELS)}")
-        if self.kernel == "compiled" and not fb_compiled.available():
-            raise ValueError("kernel 'compiled' needs numba: pip install 'fabdsl[fast]'")
+        if self.kernel in ("compiled", "fused") and not fb_compiled.available():
+            raise ValueError(f"kernel {self.kernel!r} needs numba: pip install 'fabdsl[fast]'")
         for name in ("restarts", "max_iter", "screen_iter", "finalists", "jobs"):
             if not (isinstance(getattr(self, name), (int, np.integer))
                     and getattr(self, name) >= 1):
@@ -103,7 +105,7 @@ class Engine:
         self.n_steps = int(self.mask.sum())
         self._fixed_w = None
         self.nested = any(e.nested for e in problem.emissions)
-        self.compiled_kernel = options.kernel == "compiled" or (
+        self.compiled_kernel = options.kernel in ("compiled", "fused") or (
             options.kernel == "auto" and fb_compiled.available())
 
     @property

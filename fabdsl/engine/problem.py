@@ -67,6 +67,25 @@ class Emission:
         """The M-step from ``reduce(name, *args)``: `partial` summed over all parts."""
         raise NotImplementedError
 
+    def fusable(self) -> bool:
+        """Whether `fused_pass` can run the E-step with the log-density inside it."""
+        return False
+
+    def fused_pass(self, params, values, q_prev, lengths, log_p0, A, index, log_term,
+                   depart_term):
+        """Forward-backward with this family's log-density evaluated inside the pass,
+        tilted by `log_term` (K,) on observed steps and `depart_term` (K,) on steps that
+        leave a state; returns (q, sums), sums opaque to the engine."""
+        raise NotImplementedError
+
+    def fused_mstep(self, sums, values, previous) -> dict:
+        """The M-step from the sums of the fused pass that made the current posterior."""
+        raise NotImplementedError
+
+    def fused_expected(self, sums, values, params) -> float:
+        """sum q log f at `params`, from the sums of a fused pass."""
+        raise NotImplementedError
+
     def column_sums(self) -> tuple[int, np.ndarray]:
         """(rows, column sums) of the data explained: with `column_spread`, the spread
         that sets the M-step's scale floor."""

@@ -13,6 +13,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .fabps import Engine, FitOptions, PathState, renormalise
+from .fused_engine import make_engine
 from .parallel import Runner
 
 
@@ -31,7 +32,7 @@ def run_search(problem, options: FitOptions, progress=None,
     otherwise the move candidates of each search round do; the outcome is the serial one.
     `engine` (a `fabdsl.engine.sharded.ShardedEngine`, say) replaces ``Engine(problem)``.
     """
-    engine = engine or Engine(problem, options, progress)
+    engine = engine or make_engine(problem, options, progress)
     seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
     # BLAS threads never pay on K x K matrices, and idle OpenBLAS threads spin: measured,
     # they made L-BFGS M-steps 10 times and the compiled kernel 2 times slower when the

@@ -1,0 +1,123 @@
+"""The engine with the fused E-step is the engine: step by step and fit by fit."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fabdsl as fd
+from fabdsl.engine import fused_engine
+from fabdsl.engine.fabps import Engine, FitOptions
+from fabdsl.engine.fused_engine import FusedEngine, make_engine
+from fabdsl.engine.search import run_restart
+from fabdsl.errors import FabdslError
+
+pytest.importorskip("numba")
+
+ROOT = Path(__file__).resolve().parents[1]
+GAUSS = ROOT / "models" / "gaussian_hmm.py"
+
+
+def _categorical_model():
+    m = fd.Model("categorical-hmm", states=fd.States(max=3))
+    o = m.observation(fd.Discrete(4))
+    m.observe(o, fd.Categorical())
+    m.transition(fd.Tabular())
+    m.initial(fd.Learned())
+    return fd.load_model(m)
+
+
+def _gauss_data(seed=3, n=30, T=50, missing=0.05):
+    model = fd.load_model(GAUSS)
+    arrays = fd.simulate(model, ROOT / "examples" / "gaussian_hmm.truth.json", n, T,
+                         seed=seed)
+    rng = np.random.default_rng(seed)
+    arrays["lengths"] = rng.integers(1, T + 1, size=n)
+    arrays["observations"] = np.where(rng.random((n, T)) < missing, np.nan,
+                                      arrays["observations"])
+    return model, fd.load_data(arrays, model)
+
+
+def _categorical_data(model, seed=1, n=25, T=40):
+    rng = np.random.default_rng(seed)
+    states = np.zeros((n, T), dtype=int)
+    for t in range(1, T):
+        stay = rng.random(n) < 0.85
+        states[:, t] = np.where(stay, states[:, t - 1], rng.integers(0, 3, size=n))
+    probs = np.array([[0.7, 0.1, 0.1, 0.1], [0.1, 0.7, 0.1, 0.1], [0.05, 0.05, 0.2, 0.7]])
+    obs = (rng.random((n, T, 1)) > np.cumsum(probs[states], axis=-1)).sum(-1)
+    return fd.load_data({"observations": obs.astype(float),
+                         "lengths": rng.integers(5, T + 1, size=n)}, model)
+
+
+def _same_params(a, b, rtol=1e-9):
+    for key in a["emissions"][0]:
+        np.testing.assert_allclose(a["emissions"][0][key], b["emissions"][0][key],
+                                   rtol=rtol, atol=rtol)
+    np.testing.assert_allclose(a["transition"]["probs"], b["transition"]["probs"],
+                               rtol=rtol, atol=rtol)
+
+
+@pytest.mark.parametrize("criterion", ["fic", "ml"])
+def test_one_iteration_equals_the_engine(criterion):
+    model, data = _gauss_data()
+    opts = FitOptions(criterion=criterion, max_states=4)
+    plain, fused = Engine(model.bind(data), opts), FusedEngine(model.bind(data), opts)
+    start = plain.start(np.random.default_rng(0))
+    a = plain.iterate(start, 2, tol=0.0)
+    b = fused.iterate(start, 2, tol=0.0)
+    np.testing.assert_allclose(b.q, a.q, rtol=1e-10, atol=1e-12)
+    assert b.wfic == pytest.approx(a.wfic, rel=1e-12)
+    _same_params(a.params, b.params)
+    # the criterion from the pass's sums equals the numpy criterion at the same point
+    w = plain.weights(b.states, b.q)
+    q, stats, H, _ = fused.estep(b.states, b.params, None, w, b.q)
+    new = fused.mstep(b.states, q, w, stats, b.params)
+    from_sums = fused.criterion(b.states, q, w, H, stats, new, None)
+    direct = plain.criterion(b.states, q, w, H, stats, new, plain.estep_logs(b.states, new))
+    assert from_sums == pytest.approx(direct, rel=1e-12)
+
+
+@pytest.mark.parametrize("case", ["gauss-fic", "gauss-ml", "categorical-fic"])
+def test_fit_equals_the_engine(case):
+    kind, criterion = case.split("-")
+    if kind == "gauss":
+        model, data = _gauss_data(seed=5)
+        K = 5
+    else:
+        model = _categorical_model()
+        data = _categorical_data(model)
+        K = 3
+    opts = FitOptions(criterion=criterion, max_states=K, restarts=1, seed=2, merge=True)
+    seed = np.random.SeedSequence(2).spawn(1)[0]
+    a, moves_a = run_restart(Engine(model.bind(data), opts), 0, seed)
+    b, moves_b = run_restart(FusedEngine(model.bind(data), opts), 0, seed)
+    assert b.K == a.K
+    assert [m["move"] for m in moves_b] == [m["move"] for m in moves_a]
+    assert len(b.history) == len(a.history)
+    assert b.wfic == pytest.approx(a.wfic, rel=1e-10)
+    _same_params(a.params, b.params, rtol=1e-8)
+
+
+def test_which_engine_a_fit_gets(monkeypatch):
+    model, data = _gauss_data(n=4, T=10)
+    bound = model.bind(data)
+    assert type(make_engine(bound, FitOptions())) is Engine  # short data: no compile
+    assert type(make_engine(bound, FitOptions(kernel="fused"))) is FusedEngine
+    monkeypatch.setattr(fused_engine, "FUSED_MIN_STEPS", 1)
+    assert type(make_engine(bound, FitOptions())) is FusedEngine
+    assert type(make_engine(bound, FitOptions(kernel="compiled"))) is Engine
+    paper = fd.load_model(ROOT / "models" / "paper_synthetic.py")
+    pdata = fd.load_data(ROOT / "examples" / "paper_synthetic.npz", paper)
+    assert type(make_engine(paper.bind(pdata), FitOptions())) is Engine  # a policy
+    with pytest.raises(FabdslError, match="one emission"):
+        fd.fit(paper, pdata, kernel="fused", restarts=1)
+
+
+def test_fit_with_the_fused_kernel_through_the_api():
+    model, data = _gauss_data(seed=7, n=20, T=40, missing=0.0)
+    a = fd.fit(model, data, criterion="fic", max_states=4, restarts=1, kernel="compiled")
+    b = fd.fit(model, data, criterion="fic", max_states=4, restarts=1, kernel="fused")
+    assert b.n_states == a.n_states
+    assert b.wfic == pytest.approx(a.wfic, rel=1e-10)
+    assert b.train_log_likelihood == pytest.approx(a.train_log_likelihood, rel=1e-10)
