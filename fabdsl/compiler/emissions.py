@@ -85,16 +85,22 @@ class FamilyEmission(Emission):
             try_fused_functions(self.fam) is not None
 
     def fused_pass(self, params, values, q_prev, lengths, log_p0, A, index, log_term,
-                   depart_term):
-        """One fused forward-backward at `params`: (posterior, the pass's sums)."""
-        from .fused import fused_estep, fused_functions
+                   depart_term, previous_sums=None):
+        """One fused forward-backward at `params`: (posterior, the pass's sums).
+
+        `previous_sums`, of the pass that made `q_prev`, saves computing its means."""
+        from .fused import fused_estep, fused_functions, weighted_means
 
         centres = None
         if fused_functions(self.fam).centred:  # at q_prev's weighted means: well conditioned
-            w = self.rows(q_prev)
-            total = w.sum(axis=0)[:, None]
-            means = (w.T @ self.x) / np.where(total > 0, total, 1.0)
-            centres = np.where(total > 0, means, 0.0)
+            if previous_sums is not None and len(previous_sums[0].first) == len(values):
+                centres = weighted_means(self.fam, previous_sums[0],
+                                         np.zeros((len(values), self.fam.width)))
+            else:
+                w = self.rows(q_prev)
+                total = w.sum(axis=0)[:, None]
+                means = (w.T @ self.x) / np.where(total > 0, total, 1.0)
+                centres = np.where(total > 0, means, 0.0)
         result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,
                              centres=centres, log_term=log_term, depart_term=depart_term,
                              observed=self.observed, return_q=True)

@@ -79,9 +79,11 @@ class FusedEngine(Engine):
         trans, tp = self.p.transition, params["transition"]
         A, index = trans.indexed(tp, values)
         log_p0 = self.p.initial.log_probs(params["initial"])
+        previous = self._pass_of(q_prev)
         q, sums = self.emission.fused_pass(
             params["emissions"][0], values, q_prev, self.p.lengths, log_p0, A, index,
-            tilt.get(self.emission.role), tilt.get("transition"))
+            tilt.get(self.emission.role), tilt.get("transition"),
+            previous[0] if previous is not None else None)
         result = sums[0]
         stats = trans.new_stats(K)
         trans.accumulate_counts(stats, result.counts)
