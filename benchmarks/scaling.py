@@ -6,7 +6,10 @@ compiled forward-backward kernel; data are sequences of 1000 steps (n * T from 1
 resident memory (ru_maxrss) is that size's own: one E-step for warm-up, then the median of
 the timed iterations (E-step, M-step and exact criterion).
 
-    python benchmarks/scaling.py [--max-exponent 7] [--repeats 3]
+With ``--fused``, the engine `fd.fit` runs on such data from 2^18 steps (`FusedEngine`,
+the generated fused E-step); its numba compile is not timed.
+
+    python benchmarks/scaling.py [--max-exponent 7] [--repeats 3] [--fused]
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 
-def child(steps: int, repeats: int) -> dict:
+def child(steps: int, repeats: int, fused: bool) -> dict:
     import vs_hmmlearn as vb
 
     T = min(steps, 1000)
@@ -35,7 +38,7 @@ def child(steps: int, repeats: int) -> dict:
     lengths = np.full(n, T)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t0 = time.perf_counter()
-    row = vb.engine_row(x, lengths, vb.preset(), repeats, budget=120.0)
+    row = vb.engine_row(x, lengths, vb.preset(), repeats, budget=120.0, fused=fused)
     total = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"steps": steps, "n": n, "T": T, "iteration_s": row["iter"], "estep_s": row["estep"],
@@ -47,17 +50,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-exponent", type=int, default=7)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--fused", action="store_true", help="the fused engine")
     parser.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(child(args.child, args.repeats)))
+        print(json.dumps(child(args.child, args.repeats, args.fused)))
         return
     print(f"{'n*T':>10} {'n':>6} {'iteration s':>12} {'ns/step':>8} {'E-step s':>9} "
           f"{'peak RSS MiB':>13} {'data MiB':>9}")
     for e in range(3, args.max_exponent + 1):
         out = subprocess.run([sys.executable, __file__, "--child", str(10**e),
-                              "--repeats", str(args.repeats)], capture_output=True, text=True,
-                             check=True)
+                              "--repeats", str(args.repeats)] + ["--fused"] * args.fused,
+                             capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])
         print(f"{r['steps']:>10} {r['n']:>6} {r['iteration_s']:12.4f} "
               f"{1e9 * r['iteration_s'] / r['steps']:8.0f} {r['estep_s']:9.4f} "
