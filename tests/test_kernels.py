@@ -84,12 +84,19 @@ def test_nearest_rank_patterns_equal_direct_ranks():
     rng = np.random.default_rng(3)
     n, T = trans.prev_actions.shape[:2]
     trans.prev_actions = np.round(rng.normal(0, 2, size=(n, T, 1)) * 2) / 2  # many ties
-    trans._patterns_for = None
+    trans._patterns_seen.clear()
     values = np.array([1.0, 2.0, 4.0, 3.0, 7.0])
     ranks, index = trans.patterns(values)
     direct = nearest_ranks(values, values[None, None, :] + trans.prev_actions)
     np.testing.assert_array_equal(ranks[index[:, 1:]], direct[:, 1:])
     assert len(ranks) <= len(values) ** 3 + 1
+    # the patterns of several state sets are kept, and the last one asked for is current
+    other = values[[0, 2, 4]]
+    ranks_o, index_o = trans.patterns(other)
+    np.testing.assert_array_equal(
+        ranks_o[index_o[:, 1:]], nearest_ranks(other, other[None, None, :]
+                                               + trans.prev_actions)[:, 1:])
+    assert trans.patterns(values)[0] is ranks and trans._patterns[0] is ranks
     A, _ = trans.indexed({"probs": np.array([0.5, 0.2, 0.15, 0.1, 0.05])}, values)
     np.testing.assert_allclose(A.sum(axis=-1), 1.0)
 

@@ -43,3 +43,27 @@ def test_constant_reward_to_go_gives_unit_weights():
     mask = np.ones((2, 3), dtype=bool)
     w = transform(np.full((2, 3), 4.0), mask, "shift", "mean", 1.0)
     assert np.allclose(w, 1.0)
+
+
+def test_expected_rewards_follow_the_state_set():
+    """The per-state-set reward table is reused only for the same state values."""
+    from pathlib import Path
+
+    import fabdsl as fd
+
+    root = Path(__file__).resolve().parents[1]
+    model = fd.load_model(root / "models" / "paper_synthetic.py")
+    data = fd.load_data(root / "examples" / "paper_synthetic.npz", model)
+    bound = model.bind(data)
+    rng = np.random.default_rng(0)
+    a = data.actions[..., 0]
+
+    def expected(values, q):  # the model's reward (10 - s^2 - a^2) / 10, by hand
+        table = (10 - values[None, None, :] ** 2 - a[..., None] ** 2) / 10
+        return (q * table).sum(-1) * data.mask
+
+    for values in ([1.0, 2.0, 3.0], [1.0, 3.0], [1.0, 2.0, 3.0], [2.0]):
+        values = np.array(values)
+        q = rng.dirichlet(np.ones(len(values)), size=data.mask.shape)
+        np.testing.assert_allclose(bound.step_rewards(values, q), expected(values, q),
+                                   rtol=1e-12)

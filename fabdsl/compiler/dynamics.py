@@ -21,6 +21,9 @@ from .symbolic import broadcast, lambdify
 TINY = 1e-300
 
 
+PATTERN_CACHE_BYTES = 2**25  # rank-pattern indices kept for reuse across state sets
+
+
 def _normalise_rows(counts: np.ndarray) -> np.ndarray:
     """Closed-form simplex MLE: argmax_p sum_j c_j log p_j is c / sum c (uniform if empty)."""
     total = counts.sum(axis=-1, keepdims=True)
@@ -170,7 +173,7 @@ class NearestRankTransition:
         self._target = lambdify([state, *action_symbols], target)
         self.prev_actions = prev_actions  # (n, T, width): action at t-1 stored at column t
         self.departures = float(np.sum(np.maximum(lengths - 1, 0)))
-        self._patterns_for = None
+        self._patterns_seen: dict = {}  # state values -> (ranks, index), oldest first
         self._patterns = None
 
     def describe(self) -> str:
@@ -198,10 +201,17 @@ class NearestRankTransition:
         (n, T, K, K) array is held.
         """
         key = tuple(values.tolist())
-        if self._patterns_for != key:
-            self._patterns = self._find_patterns(values)
-            self._patterns_for = key
-        return self._patterns
+        found = self._patterns_seen.get(key)
+        if found is None:
+            found = self._find_patterns(values)
+            # on small data keep several state sets: the move candidates of a search round
+            # come back to theirs; on long data the (n, T) index is kept for one set only
+            room = PATTERN_CACHE_BYTES // max(1, found[1].nbytes)
+            while self._patterns_seen and len(self._patterns_seen) >= max(1, room):
+                self._patterns_seen.pop(next(iter(self._patterns_seen)))
+            self._patterns_seen[key] = found
+        self._patterns = found
+        return found
 
     def _find_patterns(self, values):
         n, T = self.prev_actions.shape[:2]

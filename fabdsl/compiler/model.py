@@ -167,6 +167,9 @@ class CompiledModel:
         return "\n".join(lines)
 
 
+SMALL_CACHE = 2**22  # entries of a per-state-set table worth keeping between iterations
+
+
 def _previous(actions: np.ndarray) -> np.ndarray:
     """Action at t-1 stored at column t (column 0 is never used)."""
     prev = np.zeros_like(actions)
@@ -193,6 +196,7 @@ class BoundModel:
         self.weight_options = compiled.weights
         self.reward_source = self._reward_source()
         self._fixed_rewards = None
+        self._table_for, self._table = None, None
 
     @property
     def has_policy(self) -> bool:
@@ -251,9 +255,20 @@ class BoundModel:
             self._fixed_rewards = self._rewards_without_state()
         if self._fixed_rewards is not None:
             return self._fixed_rewards
+        return np.einsum("ntk,ntk->nt", q, self._reward_table(values)) * self.mask
+
+    def _reward_table(self, values: np.ndarray) -> np.ndarray:
+        """(n, T, K) reward of each step under each state value, kept for the last state
+        set while it is small: an iteration on small data is mostly such overheads, and a
+        move candidate keeps its states for several iterations."""
+        key = tuple(values.tolist())
+        if self._table_for == key:
+            return self._table
         args, shape = self._reward_args(values)
         table = broadcast(self.compiled.reward_fn(*args), shape)
-        return np.sum(q * table, axis=-1) * self.mask
+        if table.size <= SMALL_CACHE:
+            self._table_for, self._table = key, table
+        return table
 
 
 def compile_piece(family, variable, model: Model, where: str):
