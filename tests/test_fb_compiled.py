@@ -190,3 +190,26 @@ def test_gaussian_stats_equal_numpy(lengths, mode):
     assert ours[0] == pytest.approx(ref[0], rel=1e-9)
     for got, want in zip(ours[1:], ref[1:], strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def test_one_thread_and_two_give_the_same_bits(monkeypatch):
+    """Chunks follow the data, not the threads, so a `jobs` worker (one thread) sums as
+    the threaded parent does: the basis of --jobs giving the serial result bit for bit."""
+    import numba
+
+    if numba.get_num_threads() < 2:
+        pytest.skip("one numba thread")
+    rng = np.random.default_rng(11)
+    n, T, K = 300, 40, 6
+    log_e = rng.normal(size=(n, T, K))
+    A = _stochastic(rng, (2, K, K))
+    index = rng.integers(0, 2, size=(n, T))
+    lengths = rng.integers(1, T + 1, size=n)
+    log_p0 = np.log(np.full(K, 1.0 / K))
+    assert fb_compiled.chunk_count(int(lengths.sum()) * K * K) > 1
+    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+    threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
+    serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    for a, b in zip(threaded, serial, strict=True):
+        np.testing.assert_array_equal(a, b)

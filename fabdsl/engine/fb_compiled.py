@@ -48,8 +48,15 @@ import numpy as np
 TINY = 1e-300  # same floor on the per-step normaliser as forward_backward.py
 FLUSH = 512  # steps summed into local accumulators before they are added to the totals
 BLOCK = 256  # steps whose exponentials are taken together (2 x 16 KiB scratch at K = 8)
-CHUNKS_PER_THREAD = 8  # chunks are handed out one at a time, so unequal lengths balance
-PARALLEL_MIN_WORK = 2**21  # steps x K^2 below which threads cost more than they save
+# Chunks of sequences: about CHUNK_WORK steps x K^2 each, at most MAX_CHUNKS. Their number
+# depends on the data alone, never on the threads, and their sums are added in chunk
+# order: one thread (a `jobs` worker) and two give the same bits. Handed out one at a
+# time, so unequal lengths and a busy core balance.
+CHUNK_WORK = 2**16
+MAX_CHUNKS = 64
+# steps x K^2 from which threads pay (measured: 400 x 30 at K = 8, 2.1 ms serial, 1.4 ms
+# on two threads; 100 x 30, 0.55 and 0.38 ms)
+PARALLEL_MIN_WORK = 2**17
 _SERIAL_ONLY = False  # set in forked workers, see `serial_only`
 
 # exp(v) = 2^k exp(r), k = round(v / ln 2), |r| <= ln(2) / 2, exp(r) by its Taylor polynomial
@@ -531,6 +538,11 @@ def _split(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
 # --- drivers ------------------------------------------------------------------------------
 
 
+def chunk_count(work: int) -> int:
+    """Chunks for `work` steps x K^2: a function of the data, not of the threads."""
+    return int(min(MAX_CHUNKS, max(1, work // CHUNK_WORK)))
+
+
 def _chunk_starts(lengths: np.ndarray, n_chunks: int) -> np.ndarray:
     """Cut the sequences into at most n_chunks contiguous chunks of about equal steps."""
     n = len(lengths)
@@ -578,16 +590,18 @@ def _run(gauss, log_e, x, mu, h, cst, p0, A, index, lengths, pairs, q, t_store):
             log_z[i] = part.sum()
         return log_z, outer.sum(axis=0), stats.sum(axis=0)
 
-    starts = _chunk_starts(lengths, CHUNKS_PER_THREAD * threads if parallel else 1)
+    starts = _chunk_starts(lengths, chunk_count(work))
     n_chunks = len(starts) - 1
-    slots = threads if n_chunks > 1 else 1
+    threaded = parallel and n_chunks > 1
+    slots = threads if threaded else 1
     scratch = np.empty((slots, t_store, K)) if gauss else np.empty((1, 1, K))
     outer = np.zeros((n_chunks, M, K, K))
     stats = np.zeros((n_chunks, 4, K))
     args = (starts, gauss, log_e, x, mu, h, cst, p0, A, AT, index, lengths, pairs, q,
             scratch, outer, stats, log_z)
-    if n_chunks == 1:
-        _chunk(0, 0, *args)
+    if not threaded:
+        for c in range(n_chunks):
+            _chunk(c, 0, *args)
     else:
         # chunks handed out one at a time: with numba's default static split a region
         # lasts as long as its slowest thread, e.g. one sharing its core with a process

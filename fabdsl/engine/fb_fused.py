@@ -49,7 +49,6 @@ from .fb_compiled import BLOCK, FLUSH, TINY
 # q log e is summed with log e floored here: 0 where q = 0, also at log e = -inf (e = 0
 # exactly there, so a positive q never meets the floor)
 LOG_FLOOR = -1.7976931348623157e308
-CHUNKS_PER_THREAD = fb_compiled.CHUNKS_PER_THREAD
 PARALLEL_MIN_WORK = fb_compiled.PARALLEL_MIN_WORK  # steps x K^2 below which threads cost more
 
 prange = range  # rebound to numba.prange by _ensure_compiled
@@ -525,17 +524,19 @@ def _run(logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef, n_stats, p
             log_z[i] = part.sum()
         return log_z, outer.sum(axis=0), ltot.sum(axis=0), stot.sum(axis=0), q
 
-    starts = fb_compiled._chunk_starts(lengths, CHUNKS_PER_THREAD * threads if parallel else 1)
+    starts = fb_compiled._chunk_starts(lengths, fb_compiled.chunk_count(work))
     n_chunks = len(starts) - 1
-    slots = threads if n_chunks > 1 else 1
+    threaded = parallel and n_chunks > 1
+    slots = threads if threaded else 1
     scratch = np.empty((1, 1, K)) if keep else np.empty((slots, t_store, K))
     outer = np.zeros((n_chunks, M, K, K))
     ltot = np.zeros((n_chunks, 4, K))
     stot = np.zeros((n_chunks, n_stats, width, K))
     args = (starts, logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef, p0, A, AT, index,
             lengths, pairs, keep, q, scratch, outer, ltot, stot, log_z)
-    if n_chunks == 1:
-        _chunk(0, 0, *args)
+    if not threaded:
+        for c in range(n_chunks):
+            _chunk(c, 0, *args)
     else:
         # chunks handed out one at a time, as in fb_compiled (a busy core slows one thread)
         previous = numba.set_parallel_chunksize(1)

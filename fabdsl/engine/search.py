@@ -52,12 +52,22 @@ def run_search(problem, options: FitOptions, progress=None,
 
 def run_restart(engine: Engine, r: int, seed: np.random.SeedSequence,
                 runner: Runner | None = None) -> tuple[PathState, list]:
-    """One restart: its seeded start, the FAB path, then the moves."""
+    """One restart: its seeded start, the FAB path, then the moves.
+
+    With moves, the path runs to the search tolerance, like every move candidate, and the
+    state the search keeps is then finished at the fit's: the path's slow tail (a third of
+    its iterations on the paper's example) is not spent on a state a move may replace.
+    """
     rng = np.random.default_rng(seed)
-    state = engine.iterate(engine.start(rng, r), engine.opt.max_iter, tag=f"restart {r}")
+    searching = engine.opt.moves and engine.penalised
+    tol = max(engine.opt.tol, engine.opt.search_tol) if searching else None
+    state = engine.iterate(engine.start(rng, r), engine.opt.max_iter, tag=f"restart {r}",
+                           tol=tol)
     moves = []
-    if engine.opt.moves and engine.penalised:
+    if searching:
         state, moves = improve(engine, state, runner)
+        if not moves:  # `improve` polishes what a move changed
+            state = engine.iterate(state, engine.opt.max_iter, tag="polish")
     return state, moves
 
 
