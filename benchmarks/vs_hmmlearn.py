@@ -229,6 +229,18 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
     return rows
 
 
+def gaussian_model():
+    """`models/gaussian_hmm.py` with K states, compiled."""
+    import fabdsl as fd
+
+    m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
+    o = m.observation(fd.Real())
+    m.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
+    m.transition(fd.Tabular())
+    m.initial(fd.Learned())
+    return fd.load_model(m)
+
+
 def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
                budget: float, fused: bool = False) -> dict:
     """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters;
@@ -237,12 +249,7 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     from fabdsl.engine.fabps import Engine, FitOptions, PathState
     from fabdsl.engine.fused_engine import FusedEngine
 
-    m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
-    o = m.observation(fd.Real())
-    m.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
-    m.transition(fd.Tabular())
-    m.initial(fd.Learned())
-    model = fd.load_model(m)
+    model = gaussian_model()
     kind = FusedEngine if fused else Engine
     engine = kind(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
                   FitOptions(criterion="ml", kernel="fused" if fused else "compiled"))
@@ -283,12 +290,7 @@ def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int
     import fabdsl as fd
     from fabdsl.compiler import fused
 
-    m = fd.Model("gaussian-hmm-8", states=fd.States(max=K))
-    o = m.observation(fd.Real())
-    m.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
-    m.transition(fd.Tabular())
-    m.initial(fd.Learned())
-    model = fd.load_model(m)
+    model = gaussian_model()
     bound = model.bind(fd.load_data({"observations": x, "lengths": lengths}, model))
     emission = bound.emissions[0]
     fam = emission.fam
