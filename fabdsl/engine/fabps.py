@@ -425,16 +425,31 @@ class Engine:
         return renormalise(np.ascontiguousarray(q[..., keep]), self.mask)
 
     def pair_gaps(self, q, logs) -> np.ndarray:
-        """(K, K) q-weighted mean |log f_k1 - log f_k2| over the steps either state uses."""
-        total = sum(logs)
-        K = q.shape[-1]
-        gaps = np.full((K, K), np.inf)
-        for k1 in range(K):
-            for k2 in range(k1 + 1, K):
-                weight = q[..., k1] + q[..., k2]
-                gaps[k1, k2] = (np.sum(weight * np.abs(total[..., k1] - total[..., k2]))
-                                / max(weight.sum(), 1e-300))
-        return gaps
+        """(K, K) q-weighted mean |log f_k1 - log f_k2| over the steps either state uses
+        (upper triangle; inf elsewhere)."""
+        return gaps_from(*pair_sums(q, logs))
+
+
+def pair_sums(q: np.ndarray, logs: list) -> tuple[np.ndarray, np.ndarray]:
+    """Numerator and denominator of each state pair's gap: sums over steps, so that the
+    parts of sharded data add up."""
+    total = sum(logs)
+    K = q.shape[-1]
+    num, den = np.zeros((K, K)), np.zeros((K, K))
+    for k1 in range(K):
+        for k2 in range(k1 + 1, K):
+            weight = q[..., k1] + q[..., k2]
+            num[k1, k2] = np.sum(weight * np.abs(total[..., k1] - total[..., k2]))
+            den[k1, k2] = weight.sum()
+    return num, den
+
+
+def gaps_from(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    K = len(num)
+    gaps = np.full((K, K), np.inf)
+    upper = np.triu(np.ones((K, K), dtype=bool), 1)
+    gaps[upper] = num[upper] / np.maximum(den[upper], 1e-300)
+    return gaps
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:

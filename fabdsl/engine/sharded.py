@@ -22,7 +22,7 @@ import numpy as np
 
 from . import init
 from .criterion import PenaltyTerm, fab_scales, penalty_from
-from .fabps import Engine, FitOptions, _dot, renormalise
+from .fabps import Engine, FitOptions, _dot, gaps_from, pair_sums, renormalise
 from .weights import apply_weights, combine_summaries, weight_summary
 
 
@@ -153,16 +153,7 @@ class ShardWorker:
         return q, self._sums(q)
 
     def pair_sums(self, q, logs):
-        """Numerators and denominators of `Engine.pair_gaps`."""
-        total = sum(logs)
-        K = q.shape[-1]
-        num, den = np.zeros((K, K)), np.zeros((K, K))
-        for k1 in range(K):
-            for k2 in range(k1 + 1, K):
-                weight = q[..., k1] + q[..., k2]
-                num[k1, k2] = np.sum(weight * np.abs(total[..., k1] - total[..., k2]))
-                den[k1, k2] = weight.sum()
-        return num, den
+        return pair_sums(q, logs)
 
 
 class Shards:
@@ -338,12 +329,7 @@ class ShardedEngine(Engine):
 
     def pair_gaps(self, q: Parts, logs: Parts) -> np.ndarray:
         per = [(hq, hl) for hq, hl in zip(q.handles, logs.handles, strict=True)]
-        num, den = self.shards.total("pair_sums", per)
-        K = len(num)
-        gaps = np.full((K, K), np.inf)
-        upper = np.triu(np.ones((K, K), dtype=bool), 1)
-        gaps[upper] = num[upper] / np.maximum(den[upper], 1e-300)
-        return gaps
+        return gaps_from(*self.shards.total("pair_sums", per))
 
     def initial_q(self, states, rng: np.random.Generator, method: str) -> Parts:
         """The steps of `init.initial_posterior`, each global sum taken over the shards."""
