@@ -101,6 +101,9 @@ class DaskShards(Shards):
                             for s, f in enumerate(both)])
         return arrays, sums
 
+    def call_one(self, s: int, name: str, *args):
+        return self._submit(s, _call, self.workers[s], name, *args).result()
+
     def close(self) -> None:
         self.workers = []  # the futures go, and the cluster forgets the shards
 
@@ -125,5 +128,5 @@ def open_shards(client, model, paths: list[str], options: FitOptions):
     workers = [client.submit(RemoteShardWorker, spec, p, options, int(s), pure=False)
                for p, s in zip(paths, starts, strict=True)]
     distributed_wait(workers)
-    head = client.submit(_call, workers[0], "head", pure=False).result()
-    return DaskShards(client, workers), model.bind(head), counts
+    shards = DaskShards(client, workers)
+    return shards, model.bind(shards.call_one(0, "head")), counts

@@ -182,6 +182,10 @@ class Shards:
     def total(self, name: str, per_shard: list | None = None, *common):
         return tree_sum(self.gather(self.run(name, per_shard, *common)))
 
+    def call_one(self, s: int, name: str, *args):
+        """``worker.name(*args)`` on shard s alone; its value."""
+        return getattr(self.workers[s], name)(*args)
+
     def close(self) -> None:
         pass
 
