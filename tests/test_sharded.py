@@ -231,6 +231,8 @@ def test_dask_errors_name_what_is_wrong(client, tmp_path):
         fd.fit(GAUSS, paths, dask=client, criterion="bic")
     with pytest.raises(FabdslError, match="jobs"):
         fd.fit(GAUSS, paths, dask=client, jobs=2)
+    with pytest.raises(FabdslError, match="kernel 'fused' is not available on a Dask"):
+        fd.fit(GAUSS, paths, dask=client, kernel="fused")
     mixture = ROOT / "models" / "paper_synthetic_mixture.py"
     with pytest.raises(FabdslError, match="cannot be fitted on sharded data"):
         fd.fit(mixture, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
