@@ -293,7 +293,7 @@ class Engine:
 
     def expected_log_star(self, q, logs, w, trans_stats, params) -> float:
         """E_q[log p*] at `params`, from the posterior and the transition statistics."""
-        return self.expected_from(_dot(q, self.combine(logs, w)), q[:, 0].sum(axis=0),
+        return self.expected_from(_dot(q, self.combine(logs, w)), self.first_steps(q),
                                   trans_stats, params)
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:

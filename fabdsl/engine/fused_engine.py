@@ -104,7 +104,14 @@ class FusedEngine(Engine):
             return super().expected_log_star(q, logs, w, trans_stats, params)
         sums, values = found
         dot = self.emission.fused_expected(sums, values, params["emissions"][0])
-        return self.expected_from(dot, q[:, 0].sum(axis=0), trans_stats, params)
+        return self.expected_from(dot, self.first_steps(q), trans_stats, params)
+
+    def first_steps(self, q) -> np.ndarray:
+        found = self._pass_of(q)
+        if found is None:
+            return super().first_steps(q)
+        (result, _centres), _values = found
+        return result.first  # the pass summed it
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
         if logs is None and self._pass_of(q) is None:  # not a fused pass's posterior
