@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -12,6 +13,16 @@ if TYPE_CHECKING:
     from .family import CompiledFamily
 
 CHUNK = 2**16  # rows of data per vectorised log-density evaluation
+
+
+@dataclass
+class FusedPass:
+    """What a fused pass leaves for the M-step and the criterion: the kernel's sums (a
+    `fabdsl.engine.fb_fused.FusedResult`, which the engine reads too) and the centres
+    the statistics were taken at."""
+
+    result: object
+    centres: np.ndarray | None
 
 
 def floor_of(spread: np.ndarray) -> np.ndarray:
@@ -93,8 +104,8 @@ class FamilyEmission(Emission):
 
         centres = None
         if fused_functions(self.fam).centred:  # at q_prev's weighted means: well conditioned
-            if previous_sums is not None and len(previous_sums[0].first) == len(values):
-                centres = weighted_means(self.fam, previous_sums[0],
+            if previous_sums is not None and len(previous_sums.result.first) == len(values):
+                centres = weighted_means(self.fam, previous_sums.result,
                                          np.zeros((len(values), self.fam.width)))
             else:
                 w = self.rows(q_prev)
@@ -104,20 +115,19 @@ class FamilyEmission(Emission):
         result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,
                              centres=centres, log_term=log_term, depart_term=depart_term,
                              observed=self.observed, return_q=True)
-        return result.q, (result, centres)
+        return result.q, FusedPass(result, centres)
 
     def fused_mstep(self, sums, values, previous) -> dict:
         from .fused import closed_form_params
 
-        result, centres = sums
-        return closed_form_params(self.fam, result, values, centres, previous, self.floor)
+        return closed_form_params(self.fam, sums.result, values, sums.centres, previous,
+                                  self.floor)
 
     def fused_expected(self, sums, values, params) -> float:
         """sum q log f at `params`, q the fused pass's posterior."""
         from .fused import expected_log_density
 
-        result, centres = sums
-        return expected_log_density(self.fam, result, values, centres, params)
+        return expected_log_density(self.fam, sums.result, values, sums.centres, params)
 
     def column_sums(self) -> tuple[int, np.ndarray]:
         return len(self.x), self.x.sum(axis=0)

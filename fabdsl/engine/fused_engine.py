@@ -84,7 +84,7 @@ class FusedEngine(Engine):
             params["emissions"][0], values, q_prev, self.p.lengths, log_p0, A, index,
             tilt.get(self.emission.role), tilt.get("transition"),
             previous[0] if previous is not None else None)
-        result = sums[0]
+        result = sums.result
         stats = trans.new_stats(K)
         trans.accumulate_counts(stats, result.counts)
         self._last = (weakref.ref(q), sums, values)
@@ -110,8 +110,8 @@ class FusedEngine(Engine):
         found = self._pass_of(q)
         if found is None:
             return super().first_steps(q)
-        (result, _centres), _values = found
-        return result.first  # the pass summed it
+        sums, _values = found
+        return sums.result.first  # the pass summed it
 
     def criterion(self, states, q, w, entropy, trans_stats, params, logs) -> float:
         if logs is None and self._pass_of(q) is None:  # not a fused pass's posterior

@@ -75,7 +75,9 @@ class Emission:
                    depart_term):
         """Forward-backward with this family's log-density evaluated inside the pass,
         tilted by `log_term` (K,) on observed steps and `depart_term` (K,) on steps that
-        leave a state; returns (q, sums), sums opaque to the engine."""
+        leave a state. Returns (q, sums): ``sums.result`` is the kernel's
+        `fabdsl.engine.fb_fused.FusedResult` (log Z, sum q log e, the first steps' and the
+        transition sums); the rest of `sums` is the family's own."""
         raise NotImplementedError
 
     def fused_mstep(self, sums, values, previous) -> dict:
