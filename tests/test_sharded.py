@@ -264,3 +264,29 @@ def test_cli_fit_on_dask(client, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:1" in err
     assert "Traceback" not in err
+
+
+def test_the_first_mstep_sum_comes_with_the_estep(monkeypatch):
+    """Each shard returns, with its E-step, the sum the M-step asks for first (the
+    weighted means of a centred closed form): one trip to the shards fewer, same fit."""
+    model = fd.load_model(GAUSS)
+    data = fd.load_data(_simulated(model, ROOT / "examples" / "gaussian_hmm.truth.json", 12,
+                                   20, seed=2), model)
+    opts = FitOptions(criterion="fic", max_states=3)
+    sharded = _in_process(model, data, opts)
+    calls = []
+    run = Shards.run
+
+    def counted(self, name, *args):
+        calls.append(name)
+        return run(self, name, *args)
+
+    monkeypatch.setattr(Shards, "run", counted)
+    state = sharded.start(np.random.default_rng(0))
+    calls.clear()
+    after = sharded.iterate(state, 3, tol=0.0)
+    asked = [name for name in calls if name in ("partial", "estep")]
+    assert asked == ["estep", "partial"] * 3  # the statistics; the means came ahead
+    local = Engine(model.bind(data), opts)
+    expected = local.iterate(local.start(np.random.default_rng(0)), 3, tol=0.0)
+    assert after.wfic == pytest.approx(expected.wfic, rel=1e-12)

@@ -88,6 +88,16 @@ class FamilyEmission(Emission):
     def solve(self, reduce, values, previous, floor) -> dict:
         return self.fam.solve(reduce, values, previous, floor)
 
+    def first_partial(self, K: int) -> tuple | None:
+        mstep = self.fam.mstep
+        if mstep is None:
+            return None
+        if mstep.kind == "numerical":
+            return ("total",)
+        if mstep.centred:
+            return ("centres",)
+        return ("statistics", np.zeros((K, self.fam.width)))
+
     # ---- the fused E-step (fabdsl.engine.fused_engine) ----------------------------------
     def fusable(self) -> bool:
         from .fused import try_fused_functions

@@ -67,6 +67,11 @@ class Emission:
         """The M-step from ``reduce(name, *args)``: `partial` summed over all parts."""
         raise NotImplementedError
 
+    def first_partial(self, K: int) -> tuple | None:
+        """(name, *args) of the sum `solve` asks for first, given previous parameters: a
+        shard computes it with its E-step and saves the cluster a round trip."""
+        return None
+
     def fusable(self) -> bool:
         """Whether `fused_pass` can run the E-step with the log-density inside it."""
         return False

@@ -40,6 +40,9 @@ class Parts:
     first: np.ndarray | None = None
     term_occ: list | None = None
     term_weights: object = None
+    # per emission, the (request, sum) its M-step asks for first, taken with `ahead_weights`
+    ahead: list | None = None
+    ahead_weights: object = None
 
 
 def tree_sum(values: list):
@@ -128,7 +131,12 @@ class ShardWorker:
         terms = self.engine.penalty_terms(K, w, params) if penalise else []
         q, stats, dot, first, log_z = self.engine.estep_local(states, params, logs, w, terms,
                                                               scales)
-        sums = {"stats": stats, "dot": dot, "log_z": log_z, **self._sums(q, w)}
+        values = self.p.values[states]
+        # the sum each emission's M-step asks for first, while q is at hand: one trip fewer
+        ahead = [(ask, self.partial(q, w, i, values, ask[0], *ask[1:])) if ask else None
+                 for i, ask in enumerate(e.first_partial(K) for e in self.p.emissions)]
+        sums = {"stats": stats, "dot": dot, "log_z": log_z, "ahead": ahead,
+                **self._sums(q, w)}
         return q, sums
 
     def _sums(self, q, w=None) -> dict:
@@ -188,6 +196,11 @@ class Shards:
 
     def close(self) -> None:
         pass
+
+
+def _same_request(a: tuple, b: tuple) -> bool:
+    return len(a) == len(b) and a[0] == b[0] and all(
+        np.array_equal(x, y) for x, y in zip(a[1:], b[1:], strict=True))
 
 
 def _sum_dicts(parts: list[dict]) -> dict:
@@ -291,16 +304,25 @@ class ShardedEngine(Engine):
         per = [(hl, hw) for hl, hw in zip(logs.handles, w.handles, strict=True)]
         handles, sums = self.shards.run_split("estep", per, states, params, scales,
                                               bool(terms))
-        total = _sum_dicts(sums)
+        total = _sum_dicts([{k: v for k, v in part.items() if k != "ahead"} for part in sums])
         q = Parts(handles, total["occupancy"], total["first"], total["term_occ"], w)
+        q.ahead = [None if first is None else (first[0], tree_sum([p["ahead"][i][1]
+                                                                   for p in sums]))
+                   for i, first in enumerate(sums[0]["ahead"])]
+        q.ahead_weights = w
         expected = self.expected_from(total["dot"], total["first"], total["stats"], params)
         log_z = float(total["log_z"])
         return q, total["stats"], float(log_z - expected), log_z
 
     def emission_mstep(self, i: int, q: Parts, w: Parts, values, previous) -> dict:
         per = [(hq, hw) for hq, hw in zip(q.handles, w.handles, strict=True)]
+        ahead = q.ahead[i] if q.ahead is not None and q.ahead_weights is w else None
 
         def summed(name, *args):
+            nonlocal ahead
+            if ahead is not None and _same_request(ahead[0], (name, *args)):
+                found, ahead = ahead[1], None
+                return found
             return self.shards.total("partial", per, i, values, name, *args)
 
         return self.p.emissions[i].solve(summed, values, previous, self.floors[i])
