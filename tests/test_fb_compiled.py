@@ -213,3 +213,24 @@ def test_one_thread_and_two_give_the_same_bits(monkeypatch):
     serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
     for a, b in zip(threaded, serial, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_split_sequence_gives_the_same_bits_on_one_thread(monkeypatch):
+    """One long sequence is met from both ends on two threads, or one after the other
+    on one: the same arithmetic either way."""
+    import numba
+
+    if numba.get_num_threads() < 2:
+        pytest.skip("one numba thread")
+    rng = np.random.default_rng(12)
+    T, K = 3000, 5
+    log_e = rng.normal(size=(1, T, K))
+    A = _stochastic(rng, (1, K, K))
+    log_p0 = np.log(np.full(K, 1.0 / K))
+    lengths = np.array([T])
+    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+    threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, None, lengths)
+    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
+    serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, None, lengths)
+    for a, b in zip(threaded, serial, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -262,14 +262,15 @@ def test_threaded_results_do_not_depend_on_scheduling(monkeypatch):
 
 
 def test_serial_only_is_respected(monkeypatch):
-    """A forked worker (serial_only) never enters a parallel region: same result as the
-    calling-thread mode, bit for bit."""
+    """A forked worker (serial_only) never enters a parallel region, and gives the bits
+    of the threaded run: the mode (chunks, or one sequence split in two) follows the
+    data, and only whether its pieces run on two threads follows serial_only."""
     monkeypatch.setattr(fb_fused, "PARALLEL_MIN_WORK", 0)
+    threaded = run_both("categorical", 5, lengths=[30])[1]
     monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
-    a = run_both("categorical", 5, lengths=[30])[1]
-    monkeypatch.setattr(fb_fused, "PARALLEL_MIN_WORK", 2**62)
-    b = run_both("categorical", 5, lengths=[30])[1]
-    assert np.array_equal(a.log_z, b.log_z) and np.array_equal(a.stats, b.stats)
+    serial = run_both("categorical", 5, lengths=[30])[1]
+    assert np.array_equal(threaded.log_z, serial.log_z)
+    assert np.array_equal(threaded.stats, serial.stats)
 
 
 def test_without_q_same_reductions():

@@ -96,7 +96,9 @@ _JIT = {
     "_backward_first": _FAST,
     "_chunk": {},
     "_chunks": {"parallel": True},
+    "_split_role": {},
     "_split": {"parallel": True},
+    "_split_serial": {},
 }
 _lock = threading.Lock()
 _compiled = False
@@ -504,6 +506,31 @@ def _chunks(starts, gauss, log_e, x, mu, h, cst, p0, A, AT, index, lengths, pair
                pairs, q, scratch, outer, stats, log_z)
 
 
+def _split_role(role, phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
+                carry, outer, stats, part):
+    """Role `role` of phase `phase` of a split sequence (see `_split`)."""
+    K = mu.shape[0]
+    M = A.shape[0]
+    z = np.empty(BLOCK * K)
+    bits = np.empty(BLOCK * K, dtype=np.int64)
+    shift = np.empty(BLOCK)
+    vec = np.empty((6, K))
+    lo = np.zeros((M, K, K))
+    ls = np.zeros((4, K))
+    if phase == 0 and role == 0:
+        part[0] = _forward_first(m, gauss, le, xs, mu, h, cst, p0, AT, row, store, carry,
+                                 z, bits, shift, vec)
+    elif phase == 0:
+        _backward_second(m, L, gauss, le, xs, mu, h, cst, A, row, store, carry, z, bits,
+                         shift, vec)
+    elif role == 0:
+        part[1] = _forward_second(m, L, gauss, le, xs, mu, h, cst, AT, row, store, carry,
+                                  pairs, outer[0], stats[0], z, bits, shift, vec, lo, ls)
+    else:
+        _backward_first(m, gauss, le, xs, mu, h, cst, A, row, store, carry, pairs,
+                        outer[1], stats[1], z, bits, shift, vec, lo, ls)
+
+
 def _split(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store, carry, outer,
            stats, part):
     """One of the two parallel regions of a split sequence: forward on role 0, backward on 1.
@@ -513,26 +540,17 @@ def _split(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
     and their own slot of outer, stats and part; carry passes the boundary vectors.
     """
     for role in prange(2):
-        K = mu.shape[0]
-        M = A.shape[0]
-        z = np.empty(BLOCK * K)
-        bits = np.empty(BLOCK * K, dtype=np.int64)
-        shift = np.empty(BLOCK)
-        vec = np.empty((6, K))
-        lo = np.zeros((M, K, K))
-        ls = np.zeros((4, K))
-        if phase == 0 and role == 0:
-            part[0] = _forward_first(m, gauss, le, xs, mu, h, cst, p0, AT, row, store, carry,
-                                     z, bits, shift, vec)
-        elif phase == 0:
-            _backward_second(m, L, gauss, le, xs, mu, h, cst, A, row, store, carry, z, bits,
-                             shift, vec)
-        elif role == 0:
-            part[1] = _forward_second(m, L, gauss, le, xs, mu, h, cst, AT, row, store, carry,
-                                      pairs, outer[0], stats[0], z, bits, shift, vec, lo, ls)
-        else:
-            _backward_first(m, gauss, le, xs, mu, h, cst, A, row, store, carry, pairs,
-                            outer[1], stats[1], z, bits, shift, vec, lo, ls)
+        _split_role(role, phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
+                    carry, outer, stats, part)
+
+
+def _split_serial(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store, carry,
+                  outer, stats, part):
+    """`_split` on the calling thread: role 0, then role 1, with the same arithmetic
+    (a ``jobs`` worker runs no threads, and must give the threaded result's bits)."""
+    for role in range(2):
+        _split_role(role, phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
+                    carry, outer, stats, part)
 
 
 # --- drivers ------------------------------------------------------------------------------
@@ -569,7 +587,10 @@ def _run(gauss, log_e, x, mu, h, cst, p0, A, index, lengths, pairs, q, t_store):
     work = int(lengths.sum()) * K * K
     log_z = np.zeros(n)
     parallel = not _SERIAL_ONLY and threads >= 2 and work >= PARALLEL_MIN_WORK
-    if parallel and n < threads:
+    # a single sequence is split in two halves met from both ends, on two threads if
+    # there are, else one after the other: chosen by the data, so the bits are the same
+    if n == 1 and work >= PARALLEL_MIN_WORK:
+        split = _split if parallel else _split_serial
         scratch = np.empty((1, t_store, K)) if gauss else None  # q is the store otherwise
         outer = np.zeros((2, M, K, K))
         stats = np.zeros((2, 4, K))
@@ -585,8 +606,8 @@ def _run(gauss, log_e, x, mu, h, cst, p0, A, index, lengths, pairs, q, t_store):
             row = index[i] if M > 1 else index[0]
             store = scratch[0] if gauss else q[i]
             for phase in (0, 1):
-                _split(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
-                       carry, outer, stats, part)
+                split(phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pairs, store,
+                      carry, outer, stats, part)
             log_z[i] = part.sum()
         return log_z, outer.sum(axis=0), stats.sum(axis=0)
 

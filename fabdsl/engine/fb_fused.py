@@ -78,7 +78,9 @@ _JIT = {
     "_backward_first": _FAST,
     "_chunk": {},
     "_chunks": {"parallel": True},
+    "_split_role": {},
     "_split": {"parallel": True},
+    "_split_serial": {},
 }
 _lock = threading.Lock()
 _compiled = False
@@ -446,6 +448,35 @@ def _chunks(starts, logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef,
                log_z)
 
 
+def _split_role(role, phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef, p0,
+                A, AT, row, pairs, keep, store, carry, outer, ltot, stot, part):
+    """Role `role` of phase `phase` of a split sequence (see `_split`)."""
+    K = coef.shape[2]
+    M = A.shape[0]
+    z = np.empty(BLOCK * K)
+    lz = np.empty(BLOCK * K)
+    bits = np.empty(BLOCK * K, dtype=np.int64)
+    shift = np.empty(BLOCK)
+    vec = np.empty((6, K))
+    lo = np.zeros((M, K, K))
+    la = np.zeros((4, K))
+    ls = np.zeros((stot.shape[1], stot.shape[2], K))
+    if phase == 0 and role == 0:
+        part[0] = _forward_first(m, logpdf, xs, ob, dense, coef, oterm, dterm, L, p0, AT, row,
+                                 store, carry, z, lz, bits, shift, vec)
+    elif phase == 0:
+        _backward_second(m, L, logpdf, xs, ob, dense, coef, oterm, dterm, A, row, store,
+                         carry, z, lz, bits, shift, vec)
+    elif role == 0:
+        part[1] = _forward_second(m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef,
+                                  AT, row, keep, store, carry, pairs, outer[0], ltot[0],
+                                  stot[0], z, lz, bits, shift, vec, lo, la, ls)
+    else:
+        _backward_first(m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef, A, row,
+                        keep, store, carry, pairs, outer[1], ltot[1], stot[1], z, lz, bits,
+                        shift, vec, lo, la, ls)
+
+
 def _split(phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef, p0, A, AT, row,
            pairs, keep, store, carry, outer, ltot, stot, part):
     """One of the two parallel regions of a split sequence: forward on role 0, backward on 1.
@@ -455,30 +486,16 @@ def _split(phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef,
     and their own slot of outer, ltot, stot and part; carry passes the boundary vectors.
     """
     for role in prange(2):
-        K = coef.shape[2]
-        M = A.shape[0]
-        z = np.empty(BLOCK * K)
-        lz = np.empty(BLOCK * K)
-        bits = np.empty(BLOCK * K, dtype=np.int64)
-        shift = np.empty(BLOCK)
-        vec = np.empty((6, K))
-        lo = np.zeros((M, K, K))
-        la = np.zeros((4, K))
-        ls = np.zeros((stot.shape[1], stot.shape[2], K))
-        if phase == 0 and role == 0:
-            part[0] = _forward_first(m, logpdf, xs, ob, dense, coef, oterm, dterm, L, p0, AT, row,
-                                     store, carry, z, lz, bits, shift, vec)
-        elif phase == 0:
-            _backward_second(m, L, logpdf, xs, ob, dense, coef, oterm, dterm, A, row, store,
-                             carry, z, lz, bits, shift, vec)
-        elif role == 0:
-            part[1] = _forward_second(m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef,
-                                      AT, row, keep, store, carry, pairs, outer[0], ltot[0],
-                                      stot[0], z, lz, bits, shift, vec, lo, la, ls)
-        else:
-            _backward_first(m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef, A, row,
-                            keep, store, carry, pairs, outer[1], ltot[1], stot[1], z, lz, bits,
-                            shift, vec, lo, la, ls)
+        _split_role(role, phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef,
+                    p0, A, AT, row, pairs, keep, store, carry, outer, ltot, stot, part)
+
+
+def _split_serial(phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef, p0, A,
+                  AT, row, pairs, keep, store, carry, outer, ltot, stot, part):
+    """`_split` on the calling thread: role 0, then role 1, with the same arithmetic."""
+    for role in range(2):
+        _split_role(role, phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dterm, scoef,
+                    p0, A, AT, row, pairs, keep, store, carry, outer, ltot, stot, part)
 
 
 # --- driver ---------------------------------------------------------------------------------
@@ -503,7 +520,8 @@ def _run(logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef, n_stats, p
     t_store = max(1, int(lengths.max()) if n else 1)
     parallel = (not fb_compiled._SERIAL_ONLY and threads >= 2
                 and work >= PARALLEL_MIN_WORK)
-    if parallel and n < threads:
+    if n == 1 and work >= PARALLEL_MIN_WORK:  # as in fb_compiled: chosen by the data
+        split = _split if parallel else _split_serial
         scratch = None if keep else np.empty((t_store, K))
         outer = np.zeros((2, M, K, K))
         ltot = np.zeros((2, 4, K))
@@ -518,9 +536,9 @@ def _run(logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef, n_stats, p
             row = index[i] if M > 1 else index[0]
             store = q[i] if keep else scratch
             for phase in (0, 1):
-                _split(phase, m, L, logpdf, stats, x[i], obs[i], bool(dense_seq[i]), coef, oterm,
-                       dterm, scoef, p0, A, AT, row, pairs, keep, store, carry, outer, ltot,
-                       stot, part)
+                split(phase, m, L, logpdf, stats, x[i], obs[i], bool(dense_seq[i]), coef, oterm,
+                      dterm, scoef, p0, A, AT, row, pairs, keep, store, carry, outer, ltot,
+                      stot, part)
             log_z[i] = part.sum()
         return log_z, outer.sum(axis=0), ltot.sum(axis=0), stot.sum(axis=0), q
 
