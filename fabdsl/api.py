@@ -147,18 +147,22 @@ def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult
         raise FabdslError(str(exc)) from None
     except OSError as exc:
         raise FabdslError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    owned = client is not address  # connected here from an address: closed here too
     started = time.perf_counter()
-    shards, template, counts = dask_shards.open_shards(client, model, paths, opts)
     try:
+        shards, template, counts = dask_shards.open_shards(client, model, paths, opts)
         try:
-            engine = ShardedEngine(shards, template, opts, progress)
-        except ValueError as exc:
-            raise FabdslError(f"{model.where}: {exc}") from None
-        outcome = run_search(None, opts, progress, engine=engine)
-        best = outcome.best
-        log_lik = engine.log_likelihood(best)
+            try:
+                engine = ShardedEngine(shards, template, opts, progress)
+            except ValueError as exc:  # a family that cannot be sharded
+                raise FabdslError(f"{model.where}: {exc}") from None
+            outcome = run_search(None, opts, progress, engine=engine)
+            log_lik = engine.log_likelihood(outcome.best)
+        finally:
+            shards.close()
     finally:
-        shards.close()
+        if owned:
+            client.close()
     facts = engine.facts
     return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
                    {"source": f"data files {', '.join(map(str, paths))} on Dask",
@@ -166,7 +170,7 @@ def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult
                     "n_steps": int(sum(f["n_steps"] for f in facts)),
                     "max_length": int(max(f["max_length"] for f in facts)),
                     "shards": len(paths)},
-                   occupancy=best.q.occupancy)
+                   occupancy=outcome.best.q.occupancy)
 
 
 def _result(model, opts, outcome, log_lik, seconds, engine, data_info, q=None,
