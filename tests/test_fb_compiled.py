@@ -192,6 +192,16 @@ def test_gaussian_stats_equal_numpy(lengths, mode):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
 
+def _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, index, lengths):
+    """The threaded kernel and the kernel of a `jobs` worker (serial_only) agree bitwise."""
+    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+    threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
+    serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
+    for a, b in zip(threaded, serial, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_one_thread_and_two_give_the_same_bits(monkeypatch):
     """Chunks follow the data, not the threads, so a `jobs` worker (one thread) sums as
     the threaded parent does: the basis of --jobs giving the serial result bit for bit."""
@@ -207,12 +217,7 @@ def test_one_thread_and_two_give_the_same_bits(monkeypatch):
     lengths = rng.integers(1, T + 1, size=n)
     log_p0 = np.log(np.full(K, 1.0 / K))
     assert fb_compiled.chunk_count(int(lengths.sum()) * K * K) > 1
-    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
-    threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
-    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
-    serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
-    for a, b in zip(threaded, serial, strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, index, lengths)
 
 
 def test_a_split_sequence_gives_the_same_bits_on_one_thread(monkeypatch):
@@ -228,9 +233,4 @@ def test_a_split_sequence_gives_the_same_bits_on_one_thread(monkeypatch):
     A = _stochastic(rng, (1, K, K))
     log_p0 = np.log(np.full(K, 1.0 / K))
     lengths = np.array([T])
-    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
-    threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, None, lengths)
-    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
-    serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, None, lengths)
-    for a, b in zip(threaded, serial, strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, None, lengths)

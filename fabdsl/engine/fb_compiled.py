@@ -94,6 +94,7 @@ _JIT = {
     "_backward_second": _FAST,
     "_forward_second": _FAST,
     "_backward_first": _FAST,
+    "_scratch": {},
     "_chunk": {},
     "_chunks": {"parallel": True},
     "_split_role": {},
@@ -464,6 +465,13 @@ def _backward_first(m, gauss, le, xs, mu, h, cst, A, row, store, carry, pairs, o
     _flush(ls, stats)
 
 
+def _scratch(K, M):
+    """One thread's working arrays: exponentials (z, bits, shift), vectors, and the
+    short-range pair and moment accumulators."""
+    return (np.empty(BLOCK * K), np.empty(BLOCK * K, dtype=np.int64), np.empty(BLOCK),
+            np.empty((6, K)), np.zeros((M, K, K)), np.zeros((4, K)))
+
+
 def _chunk(c, slot, starts, gauss, log_e, x, mu, h, cst, p0, A, AT, index, lengths, pairs,
            q, scratch, outer, stats, log_z):
     """The sequences of chunk c in turn on one thread, into outer[c], stats[c], log_z.
@@ -474,12 +482,7 @@ def _chunk(c, slot, starts, gauss, log_e, x, mu, h, cst, p0, A, AT, index, lengt
     """
     K = mu.shape[0]
     M = A.shape[0]
-    z = np.empty(BLOCK * K)
-    bits = np.empty(BLOCK * K, dtype=np.int64)
-    shift = np.empty(BLOCK)
-    vec = np.empty((6, K))
-    lo = np.zeros((M, K, K))
-    ls = np.zeros((4, K))
+    z, bits, shift, vec, lo, ls = _scratch(K, M)
     carry = np.empty((2, K))
     for i in range(starts[c], starts[c + 1]):
         L = lengths[i]
@@ -511,12 +514,7 @@ def _split_role(role, phase, m, L, gauss, le, xs, mu, h, cst, p0, A, AT, row, pa
     """Role `role` of phase `phase` of a split sequence (see `_split`)."""
     K = mu.shape[0]
     M = A.shape[0]
-    z = np.empty(BLOCK * K)
-    bits = np.empty(BLOCK * K, dtype=np.int64)
-    shift = np.empty(BLOCK)
-    vec = np.empty((6, K))
-    lo = np.zeros((M, K, K))
-    ls = np.zeros((4, K))
+    z, bits, shift, vec, lo, ls = _scratch(K, M)
     if phase == 0 and role == 0:
         part[0] = _forward_first(m, gauss, le, xs, mu, h, cst, p0, AT, row, store, carry,
                                  z, bits, shift, vec)

@@ -76,6 +76,7 @@ _JIT = {
     "_backward_second": _FAST,
     "_forward_second": _FAST,
     "_backward_first": _FAST,
+    "_scratch": {},
     "_chunk": {},
     "_chunks": {"parallel": True},
     "_split_role": {},
@@ -399,6 +400,14 @@ def _backward_first(m, L, logpdf, stats, xs, obs, dense, coef, oterm, dterm, sco
     _flush_all(lo, outer, la, ltot, ls, stot)
 
 
+def _scratch(K, M, n_stats, width):
+    """One thread's working arrays: exponentials and log-densities of a block (z, lz,
+    bits, shift), vectors, and the short-range pair, moment and statistic accumulators."""
+    return (np.empty(BLOCK * K), np.empty(BLOCK * K), np.empty(BLOCK * K, dtype=np.int64),
+            np.empty(BLOCK), np.empty((6, K)), np.zeros((M, K, K)), np.zeros((4, K)),
+            np.zeros((n_stats, width, K)))
+
+
 def _chunk(c, slot, starts, logpdf, stats, x, obs, dense_seq, coef, oterm, dterm, scoef, p0, A, AT,
            index, lengths, pairs, keep, q, scratch, outer, ltot, stot, log_z):
     """The sequences of chunk c in turn on one thread, into outer[c], ltot[c], stot[c].
@@ -409,16 +418,7 @@ def _chunk(c, slot, starts, logpdf, stats, x, obs, dense_seq, coef, oterm, dterm
     """
     K = coef.shape[2]
     M = A.shape[0]
-    n_stats = stot.shape[1]
-    width = stot.shape[2]
-    z = np.empty(BLOCK * K)
-    lz = np.empty(BLOCK * K)
-    bits = np.empty(BLOCK * K, dtype=np.int64)
-    shift = np.empty(BLOCK)
-    vec = np.empty((6, K))
-    lo = np.zeros((M, K, K))
-    la = np.zeros((4, K))
-    ls = np.zeros((n_stats, width, K))
+    z, lz, bits, shift, vec, lo, la, ls = _scratch(K, M, stot.shape[1], stot.shape[2])
     carry = np.empty((2, K))
     for i in range(starts[c], starts[c + 1]):
         L = lengths[i]
@@ -453,14 +453,7 @@ def _split_role(role, phase, m, L, logpdf, stats, xs, ob, dense, coef, oterm, dt
     """Role `role` of phase `phase` of a split sequence (see `_split`)."""
     K = coef.shape[2]
     M = A.shape[0]
-    z = np.empty(BLOCK * K)
-    lz = np.empty(BLOCK * K)
-    bits = np.empty(BLOCK * K, dtype=np.int64)
-    shift = np.empty(BLOCK)
-    vec = np.empty((6, K))
-    lo = np.zeros((M, K, K))
-    la = np.zeros((4, K))
-    ls = np.zeros((stot.shape[1], stot.shape[2], K))
+    z, lz, bits, shift, vec, lo, la, ls = _scratch(K, M, stot.shape[1], stot.shape[2])
     if phase == 0 and role == 0:
         part[0] = _forward_first(m, logpdf, xs, ob, dense, coef, oterm, dterm, L, p0, AT, row,
                                  store, carry, z, lz, bits, shift, vec)
