@@ -101,6 +101,30 @@ def test_nearest_rank_patterns_equal_direct_ranks():
     np.testing.assert_allclose(A.sum(axis=-1), 1.0)
 
 
+def test_nearest_rank_patterns_of_a_subset_equal_those_from_the_data():
+    """A subset's patterns derived from a kept superset's are the very arrays the data
+    give (ties included), so a fit's sums run in one order whichever way they came."""
+    numpy_engine, _ = engines("nearest-rank")
+    trans = numpy_engine.p.transition
+    rng = np.random.default_rng(4)
+    n, T = trans.prev_actions.shape[:2]
+    trans.prev_actions = np.round(rng.normal(0, 2, size=(n, T, 1)) * 2) / 2
+    trans._patterns_seen.clear()
+    values = np.array([1.0, 2.0, 4.0, 3.0, 7.0, 5.5, 6.0])
+    trans.patterns(values)
+    for keep in ([0, 2, 4], [6, 1, 3], [5, 0, 1, 2], [3]):
+        sub = values[keep]
+        derived = trans._from_superset(sub)
+        assert derived is not None
+        scratch = trans._find_patterns(sub)
+        np.testing.assert_array_equal(derived[0], scratch[0])
+        np.testing.assert_array_equal(derived[1], scratch[1])
+        np.testing.assert_array_equal(
+            derived[0][derived[1][:, 1:]],
+            nearest_ranks(sub, sub[None, None, :] + trans.prev_actions)[:, 1:])
+    assert trans._from_superset(np.array([1.0, 9.0])) is None  # 9 is in no kept set
+
+
 def test_kernel_option_is_checked():
     with pytest.raises(ValueError, match="kernel 'cuda'"):
         FitOptions(kernel="cuda")

@@ -70,6 +70,21 @@ def nearest_ranks(values: np.ndarray, target: np.ndarray) -> np.ndarray:
     return ranks.astype(np.int8 if K < 127 else np.int32)
 
 
+def _canonical(ranks: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rank matrices in sorted order, and the index remapped to them.
+
+    One state set then has one stack and one index, whether found from the data or from
+    a superset's, so sums over the patterns run in one order (what ``--jobs`` relies on).
+    Column 0 (no transition into a first step) points at pattern 0.
+    """
+    M, K = ranks.shape[0], ranks.shape[-1]
+    rows = np.ascontiguousarray(ranks.reshape(M, K * K))
+    distinct, inverse = np.unique(rows, axis=0, return_inverse=True)
+    out = inverse.reshape(-1)[index]
+    out[:, 0] = 0
+    return distinct.reshape(-1, K, K).astype(np.int64), out
+
+
 class TabularTransition:
     """One row per from-state (and per discrete previous action with ``by_action``)."""
 
@@ -203,7 +218,7 @@ class NearestRankTransition:
         key = tuple(values.tolist())
         found = self._patterns_seen.get(key)
         if found is None:
-            found = self._find_patterns(values)
+            found = self._from_superset(values) or self._find_patterns(values)
             # on small data keep several state sets: the move candidates of a search round
             # come back to theirs; on long data the (n, T) index is kept for one set only
             room = PATTERN_CACHE_BYTES // max(1, found[1].nbytes)
@@ -235,7 +250,27 @@ class NearestRankTransition:
                 local[u] = seen[b]
             index[:, t0:t1] = local[inverse.reshape(-1)].reshape(n, t1 - t0)
         ranks = np.array(stack, dtype=np.int64) if stack else np.zeros((1, K, K), np.int64)
-        return ranks, index
+        return _canonical(ranks, index)
+
+    def _from_superset(self, values) -> tuple[np.ndarray, np.ndarray] | None:
+        """The patterns of `values` from those of a kept superset, without the data.
+
+        The states of a subset are ordered by distance as they were in the superset (the
+        order is total: ties go to the smaller value), so a sub-rank is the number of kept
+        states ranked before: exact, no distance recomputed. Every state set of a search
+        after the first (shrinkage, deletions, merges) is a subset of one before it.
+        """
+        wanted = set(values.tolist())
+        for key, (ranks, index) in reversed(self._patterns_seen.items()):
+            if not wanted <= set(key) or len(wanted) == len(key):
+                continue
+            pos = {v: i for i, v in enumerate(key)}
+            keep = np.array([pos[v] for v in values.tolist()])
+            sub = ranks[:, keep][:, :, keep]  # (M, K, K): superset ranks of the kept states
+            sub_ranks = np.argsort(np.argsort(sub, axis=-1, kind="stable"), axis=-1,
+                                   kind="stable")
+            return _canonical(sub_ranks, index)
+        return None
 
     def indexed(self, params, values) -> tuple[np.ndarray, np.ndarray]:
         ranks, index = self.patterns(values)
