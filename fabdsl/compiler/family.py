@@ -29,7 +29,7 @@ from ..language.constraints import Constraint, simplex
 from ..language.families import Family, Free
 from ..language.model import Variable
 from . import cache
-from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, derive_closed_form
+from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, column_sums, derive_closed_form
 from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)
@@ -404,8 +404,11 @@ class CompiledFamily:
         """log f(x_n | state k) as an (N, K) array; x is (N, width), values (K,)."""
         K = len(values)
         args = [a[None, :, :] for a in self.symbol_arrays(params)] if self.free else []
-        out = self._logpdf(x[:, None, :], values[None, :, None], *args)
-        return broadcast(out, (x.shape[0], K, self.width)).sum(axis=-1)
+        raw = self._logpdf(x[:, None, :], values[None, :, None], *args)
+        full = (x.shape[0], K, self.width)
+        if not (isinstance(raw, np.ndarray) and raw.shape == full and raw.dtype == float):
+            raw = np.array(broadcast(raw, full))  # a constant or a partial shape: made whole
+        return raw[..., 0] if self.width == 1 else raw.sum(axis=-1)
 
     def fit(self, x, weights, values, previous, floor):
         """Weighted MLE per state; weights is (N, K); `previous` None: a moment start."""
@@ -423,7 +426,7 @@ class CompiledFamily:
     def partial(self, name: str, x, weights, values, *args):
         """One part's contribution to a sum `solve` asks for; rows x (N, width)."""
         if name == "moments":
-            return weights.sum(axis=0), weights.T @ x, weights.T @ (x**2)
+            return column_sums(weights), weights.T @ x, weights.T @ (x**2)
         return self.mstep.partial(name, x, weights, values, *args)
 
     def initial_params(self, x, weights, floor) -> dict[str, np.ndarray]:

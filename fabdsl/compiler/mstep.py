@@ -74,14 +74,16 @@ class ClosedFormMStep:
         self.stats, self.S, self.objective, self.roots = stats, S, objective, roots
         self.centred = centred
         x, s, c = fam.x, fam.s, fam.centre
-        self._stat_fns = [(lambdify([x, s], h), s in h.free_symbols) for h in stats]
+        # (function, uses the state value, uses the data) of each statistic
+        self._stat_fns = [(lambdify([x, s], h), s in h.free_symbols, x in h.free_symbols)
+                          for h in stats]
         self._root_fns = [lambdify([*S, s, c], list(root)) for root in roots]
         self._objective_fn = lambdify([*S, s, c, *fam.param_symbols], objective)
 
     def partial(self, name: str, x, weights, values, *args):
         """A sum over the rows of `x` that `solve` asks for (see `LocalRows`)."""
         if name == "centres":
-            return weights.sum(axis=0), weights.T @ x
+            return column_sums(weights), weights.T @ x
         if name == "statistics":
             return self.statistics(x, weights, values, *args)
         raise ValueError(f"closed-form M-step: unknown sum {name!r}")
@@ -97,16 +99,16 @@ class ClosedFormMStep:
             return [np.sum(ps, axis=0) for ps in zip(*parts, strict=True)]
         N, K = weights.shape
         width = x.shape[1]
+        shape = (N, K, width)
+        y = x[:, None, :] - centres[None] if self.centred else x[:, None, :]
+        total = None
         out = []
-        if self.centred:
-            y = x[:, None, :] - centres[None]
-            for fn, _ in self._stat_fns:
-                h = broadcast(fn(y, values[None, :, None]), (N, K, width))
-                out.append(np.einsum("nkw,nk->kw", h, weights))
-            return out
-        for fn, uses_state in self._stat_fns:
-            if uses_state:
-                h = broadcast(fn(x[:, None, :], values[None, :, None]), (N, K, width))
+        for fn, uses_state, uses_data in self._stat_fns:
+            if not uses_data:  # h(v_k) sum_n w_nk: no pass over the rows
+                total = column_sums(weights) if total is None else total
+                out.append(broadcast(fn(0.0, values[:, None]), (K, width)) * total[:, None])
+            elif uses_state or self.centred:
+                h = broadcast(fn(y, values[None, :, None]), shape)
                 out.append(np.einsum("nkw,nk->kw", h, weights))
             else:
                 h = broadcast(fn(x, 0.0), (N, width))
@@ -179,7 +181,7 @@ class NumericalMStep:
     def partial(self, name: str, x, weights, values, *args):
         """A sum over the rows of `x` that `solve` asks for (see `LocalRows`)."""
         if name == "total":
-            return weights.sum(axis=0)
+            return column_sums(weights)
         if name == "objective":  # state k at unconstrained point u
             k, u = args
             w = weights[:, k]
@@ -238,6 +240,11 @@ class NumericalMStep:
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
+
+
+def column_sums(weights: np.ndarray) -> np.ndarray:
+    """(K,) sums of an (N, K) array's columns."""
+    return np.einsum("nk->k", weights)  # 4 times faster than weights.sum(axis=0)
 
 
 class LocalRows:

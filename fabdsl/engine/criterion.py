@@ -22,6 +22,10 @@ class PenaltyTerm:
     coef: np.ndarray  # (n, T)
 
     def occupancy(self, q: np.ndarray) -> np.ndarray:
+        """(K,) sum of coef q; zeros for a term without parameters, which neither
+        penalises nor tilts (a pass over q saved for a known family)."""
+        if not np.any(self.D > 0):
+            return np.zeros(q.shape[-1])
         return np.einsum("nt,ntk->k", self.coef, q)
 
 
@@ -43,23 +47,3 @@ def fab_scales(terms: list[PenaltyTerm], occupancies: list[np.ndarray]) -> list[
     """D_k / (2 occupancy_k) of each term: the slope of its log penalty at q_prev."""
     return [0.5 * term.D / np.maximum(occ, TINY) for term, occ in zip(terms, occupancies,
                                                                       strict=True)]
-
-
-def fab_log_factor(terms: list[PenaltyTerm], q_prev: np.ndarray,
-                   scales: list[np.ndarray] | None = None) -> np.ndarray:
-    """log delta[i, t, k] = - sum_terms D_k coef[i, t] / (2 occupancy_k(q_prev)).
-
-    The tangent of each concave log penalty at q_prev; linear in q, so it acts as a
-    per-step emission factor in the E-step. `scales` (from `fab_scales`) replaces the
-    occupancies of q_prev where those are sums over sharded data.
-    """
-    if scales is None:
-        scales = fab_scales(terms, [term.occupancy(q_prev) for term in terms])
-    out = None
-    for term, scale in zip(terms, scales, strict=True):
-        if np.any(term.D > 0):
-            part = term.coef[..., None] * scale[None, None, :]
-            out = -part if out is None else out - part
-    if out is None:  # no term has parameters (terms is never empty here)
-        return np.zeros(terms[0].coef.shape + (len(terms[0].D),))
-    return out

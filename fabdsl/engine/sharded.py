@@ -22,7 +22,7 @@ import numpy as np
 
 from . import init
 from .criterion import PenaltyTerm, fab_scales, penalty_from
-from .fabps import Engine, FitOptions, _dot, gaps_from, pair_sums, renormalise
+from .fabps import Engine, FitOptions, gaps_from, pair_sums, renormalise
 from .weights import apply_weights, combine_summaries, weight_summary
 
 
@@ -140,7 +140,7 @@ class ShardWorker:
         return q, sums
 
     def _sums(self, q, w=None) -> dict:
-        out = {"occupancy": q.sum(axis=(0, 1)), "first": q[:, 0].sum(axis=0)}
+        out = {"occupancy": self.engine.occupancy(q), "first": self.engine.first_steps(q)}
         if w is not None:
             out["term_occ"] = self.occupancies(q, w, q.shape[-1])
         return out
@@ -150,7 +150,7 @@ class ShardWorker:
         return e.partial(q * w[..., None] if e.weighted else q, values, name, *args)
 
     def dot(self, q, logs, w) -> float:
-        return _dot(q, self.engine.combine(logs, w))
+        return self.engine.log_star_dot(q, logs, w)
 
     def restrict(self, q, keep):
         q = self.engine.restricted_posterior(q, keep)
