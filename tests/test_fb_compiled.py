@@ -165,6 +165,21 @@ def test_pair_counts_off_and_bad_index():
         forward_backward_indexed(log_e, log_p0, A, index, lengths)
 
 
+@pytest.mark.parametrize("n", [1, 7, 400, 2**16 + 5])
+def test_chunk_starts_partition_the_sequences(n):
+    """Contiguous chunks covering every sequence once, of about equal steps; the cached
+    answer (few sequences) is the computed one."""
+    lengths = np.random.default_rng(n).integers(0, 60, size=n)
+    for count in (1, 3, 64):
+        starts = fb_compiled._chunk_starts(lengths, count)
+        assert starts[0] == 0 and starts[-1] == n and np.all(np.diff(starts) > 0)
+        assert len(starts) - 1 <= count
+        np.testing.assert_array_equal(starts, fb_compiled._starts(lengths, count))
+        if n > 10 * count:
+            steps = np.add.reduceat(lengths, starts[:-1])
+            assert steps.max() <= lengths.sum() / (len(starts) - 1) + 2 * lengths.max()
+
+
 def _gaussian_reference(x, lengths, log_p0, A, means, sds):
     log_e = (-0.5 * np.log(2 * np.pi) - np.log(sds)
              - 0.5 * ((x[..., None] - means) / sds) ** 2)

@@ -28,8 +28,9 @@ from ..errors import ModelError
 from ..language.constraints import Constraint, simplex
 from ..language.families import Family, Free
 from ..language.model import Variable
+from ..reductions import column_sums
 from . import cache
-from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, column_sums, derive_closed_form
+from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, derive_closed_form
 from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)

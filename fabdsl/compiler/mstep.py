@@ -19,6 +19,7 @@ import sympy as sp
 from scipy.optimize import minimize
 
 from ..language.constraints import simplex
+from ..reductions import column_sums
 from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
 
@@ -240,11 +241,6 @@ class NumericalMStep:
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
-
-
-def column_sums(weights: np.ndarray) -> np.ndarray:
-    """(K,) sums of an (N, K) array's columns."""
-    return np.einsum("nk->k", weights)  # 4 times faster than weights.sum(axis=0)
 
 
 class LocalRows:

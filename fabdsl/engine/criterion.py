@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..reductions import weighted_column_sums
+
 TINY = 1e-300
 
 
@@ -26,7 +28,7 @@ class PenaltyTerm:
         penalises nor tilts (a pass over q saved for a known family)."""
         if not np.any(self.D > 0):
             return np.zeros(q.shape[-1])
-        return np.einsum("nt,ntk->k", self.coef, q)
+        return weighted_column_sums(self.coef, q)
 
 
 def penalty(terms: list[PenaltyTerm], q: np.ndarray) -> float:

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 import threading
-from functools import cache
+from functools import cache, lru_cache
 
 import numpy as np
 
@@ -561,6 +561,18 @@ def chunk_count(work: int) -> int:
 
 def _chunk_starts(lengths: np.ndarray, n_chunks: int) -> np.ndarray:
     """Cut the sequences into at most n_chunks contiguous chunks of about equal steps."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    if len(lengths) <= 2**16:  # every E-step of a fit asks again with the same lengths
+        return _cached_starts(lengths.tobytes(), n_chunks)
+    return _starts(lengths, n_chunks)
+
+
+@lru_cache(maxsize=8)
+def _cached_starts(key: bytes, n_chunks: int) -> np.ndarray:
+    return _starts(np.frombuffer(key, dtype=np.int64), n_chunks)
+
+
+def _starts(lengths: np.ndarray, n_chunks: int) -> np.ndarray:
     n = len(lengths)
     cum = np.cumsum(lengths)
     if n_chunks <= 1 or n <= 1 or cum[-1] == 0:
@@ -712,9 +724,11 @@ def forward_backward_indexed(
         index = np.ascontiguousarray(index, dtype=np.int64)
         if index.shape != (n, T):
             raise ValueError(f"index needs shape ({n}, {T}), got {index.shape}")
-        used = (np.arange(T)[None, :] < lengths[:, None]) & (np.arange(T) >= 1)[None, :]
-        if used.any() and (index[used].min() < 0 or index[used].max() >= M):
-            raise ValueError(f"index values must lie in [0, {M}) on steps 1 .. length - 1")
+        if index.size and (index.min() < 0 or index.max() >= M):  # then look closer:
+            # only steps 1 .. length - 1 are read
+            used = (np.arange(T)[None, :] < lengths[:, None]) & (np.arange(T) >= 1)[None, :]
+            if used.any() and (index[used].min() < 0 or index[used].max() >= M):
+                raise ValueError(f"index values must lie in [0, {M}) on steps 1 .. length - 1")
     else:
         index = np.zeros((1, 1), dtype=np.int64)  # never read with M = 1
 
