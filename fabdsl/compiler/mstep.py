@@ -100,8 +100,8 @@ class ClosedFormMStep:
             return [np.sum(ps, axis=0) for ps in zip(*parts, strict=True)]
         N, K = weights.shape
         width = x.shape[1]
-        shape = (N, K, width)
-        y = x[:, None, :] - centres[None] if self.centred else x[:, None, :]
+        shape = (K, N, width)  # state-major: numpy's inner loops run over the rows
+        y = x[None] - centres[:, None, :] if self.centred else x[None]
         total = None
         out = []
         for fn, uses_state, uses_data in self._stat_fns:
@@ -109,8 +109,8 @@ class ClosedFormMStep:
                 total = column_sums(weights) if total is None else total
                 out.append(broadcast(fn(0.0, values[:, None]), (K, width)) * total[:, None])
             elif uses_state or self.centred:
-                h = broadcast(fn(y, values[None, :, None]), shape)
-                out.append(np.einsum("nkw,nk->kw", h, weights))
+                h = broadcast(fn(y, values[:, None, None]), shape)
+                out.append(np.einsum("knw,nk->kw", h, weights))
             else:
                 h = broadcast(fn(x, 0.0), (N, width))
                 out.append(weights.T @ h)
