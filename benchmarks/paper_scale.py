@@ -20,11 +20,8 @@ CONFIGS = [("numpy", 1, 1), ("compiled", 1, 1), ("compiled", 1, 2), ("compiled",
            ("compiled", 3, 2)]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeats", type=int, default=3)
-    args = ap.parse_args()
-
+def paper_data():
+    """The compiled model and its simulated data set, n·T = 12 000."""
     import fabdsl as fd
 
     model = fd.load_model(ROOT / "models" / "paper_synthetic.py")
@@ -32,17 +29,33 @@ def main() -> None:
                          seed=1)
     data = fd.load_data(arrays, model)
     fd.fit(model, data, restarts=1, max_iter=3, kernel="compiled")  # compile the kernel
+    return model, data
+
+
+def time_fits(model, data, kernel: str, restarts: int, jobs: int, repeats: int):
+    """(sorted seconds of `repeats` fits, the last fit's result)."""
+    import fabdsl as fd
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = fd.fit(model, data, restarts=restarts, seed=0, kernel=kernel, jobs=jobs)
+        times.append(time.perf_counter() - t0)
+    return sorted(times), res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    model, data = paper_data()
     print("paper_synthetic, n·T = 12 000, K from 8, delete moves, wfic; "
           f"median of {args.repeats} fits\n")
     print("| kernel | restarts | jobs | seconds | iterations (kept path) | K | criterion |")
     print("|---|---|---|---|---|---|---|")
     for kernel, restarts, jobs in CONFIGS:
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            res = fd.fit(model, data, restarts=restarts, seed=0, kernel=kernel, jobs=jobs)
-            times.append(time.perf_counter() - t0)
-        times.sort()
+        times, res = time_fits(model, data, kernel, restarts, jobs, args.repeats)
         iters = sum(1 for h in res.history if "iteration" in h)
         print(f"| {kernel} | {restarts} | {jobs} | {times[len(times) // 2]:.2f} | {iters} | "
               f"{res.n_states} | {res.wfic:.2f} |")

@@ -242,17 +242,20 @@ def gaussian_model():
 
 
 def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
-               budget: float, fused: bool = False) -> dict:
+               budget: float, fused: bool | None = False) -> dict:
     """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters;
-    with `fused`, the engine `fd.fit` picks on long data (`kernel="fused"`)."""
+    with `fused`, the engine `fd.fit` picks on long data (`kernel="fused"`); with None,
+    the engine `fd.fit` picks for these data (``kernel="auto"``)."""
     import fabdsl as fd
-    from fabdsl.engine.fabps import Engine, FitOptions, PathState
-    from fabdsl.engine.fused_engine import FusedEngine
+    from fabdsl.engine.fabps import FitOptions, PathState
+    from fabdsl.engine.fused_engine import FusedEngine, make_engine
 
     model = gaussian_model()
-    kind = FusedEngine if fused else Engine
-    engine = kind(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
-                  FitOptions(criterion="ml", kernel="fused" if fused else "compiled"))
+    kernel = "auto" if fused is None else "fused" if fused else "compiled"
+    engine = make_engine(model.bind(fd.load_data({"observations": x, "lengths": lengths},
+                                                 model)),
+                         FitOptions(criterion="ml", kernel=kernel))
+    fused = isinstance(engine, FusedEngine)
     states = np.arange(K)
     start = {"emissions": [{"loc": params["means"][:, None], "scale": params["sds"][:, None]}],
              "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
@@ -261,8 +264,10 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     if fused:  # the numba compile of the generated kernel, once per process: not timed
         t0 = time.perf_counter()
         engine.iterate(PathState(states, start, q0), 1)
-        print(f"fabdsl engine (fused), {x.shape[0]} x {x.shape[1]}: generated kernel "
-              f"compiled in {time.perf_counter() - t0:.1f} s (not timed below)")
+        took = time.perf_counter() - t0
+        if took > 1.0:
+            print(f"fabdsl engine (fused), {x.shape[0]} x {x.shape[1]}: generated kernel "
+                  f"compiled in {took:.1f} s (not timed below)")
     e_times, it_times, spent = [], [], 0.0
     while len(e_times) < repeats and (not e_times or spent + it_times[-1] < budget):
         t0 = time.perf_counter()
@@ -278,7 +283,7 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
     p = after.params
     new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],
            "means": p["emissions"][0]["loc"][:, 0], "sds": p["emissions"][0]["scale"][:, 0]}
-    return {"path": "fabdsl engine (fused)" if fused else "fabdsl engine",
+    return {"path": "fabdsl engine (fused)" if fused else "fabdsl engine", "fused": fused,
             "estep": float(np.median(e_times)),
             "iter": float(np.median(it_times)), "runs": len(e_times), "ll": float(log_z),
             "params": new}

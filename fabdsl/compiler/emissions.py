@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..engine.problem import Emission
+from ..reductions import column_sums
 
 if TYPE_CHECKING:
     from .family import CompiledFamily
@@ -119,7 +120,7 @@ class FamilyEmission(Emission):
                                          np.zeros((len(values), self.fam.width)))
             else:
                 w = self.rows(q_prev)
-                total = w.sum(axis=0)[:, None]
+                total = column_sums(w)[:, None]
                 means = (w.T @ self.x) / np.where(total > 0, total, 1.0)
                 centres = np.where(total > 0, means, 0.0)
         result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,

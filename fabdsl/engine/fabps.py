@@ -223,6 +223,9 @@ class Engine:
                 total, owned = term, e.weighted
             elif owned:
                 total += term
+            elif e.weighted:  # `term` is a new array: add into it
+                term += total
+                total, owned = term, True
             else:
                 total, owned = total + term, True
         return total.copy() if writable and not owned else total

@@ -1,0 +1,133 @@
+"""Issue 4's speed and scale targets, measured in one run: one table, each target met or not.
+
+    python benchmarks/targets.py [--quick] [--repeats 5]        # or: make bench
+
+1. An EM iteration in at most a third of hmmlearn ``scaling``'s time (GaussianHMM, K = 8,
+   1-D, parameters preset), on 400 x 30 and on 1 x 10^6 steps: the engine `fd.fit` picks
+   for those data (the compiled kernel on 400 x 30, the fused E-step from 2^18 steps),
+   same data, same start, ratio measured in this run; the log-likelihoods must agree.
+2. The paper-scale fit in under 2 s: `models/paper_synthetic.py`, n·T = 12 000, K from 8,
+   delete moves, wfic, one restart (the paper's "a fit"), median of 3 after a warm-up.
+   Three restarts (`fd.fit`'s default) are timed and shown too.
+3. Time linear in n·T: the slope of log seconds on log n·T, 10^4 to 10^7 steps, of the
+   engine `fd.fit` picks at each size (each size in a fresh process), at most 1.1.
+4. Memory bounded: peak resident memory at 10^7 steps, K = 8, under 4 GiB (same series).
+5. ``jobs=2`` gives the serial paper-scale fit bit for bit.
+
+The Dask target (a fit on a LocalCluster equals the local fit to 1e-10) is a test:
+``tests/test_sharded.py`` in ``make test``; ``benchmarks/dask_shards.py`` times it.
+With ``--quick`` the series stops at 10^6 (the memory target is then not measured).
+About 4 minutes in full, 2 with ``--quick``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+import paper_scale  # noqa: E402
+import scaling  # noqa: E402
+import vs_hmmlearn as vb  # noqa: E402
+
+GIB = 1024.0  # MiB
+
+
+def iteration_ratio(n: int, T: int, repeats: int) -> dict:
+    """hmmlearn scaling and the engine `fd.fit` picks, on the same data and start.
+
+    The two alternate, one iteration each, so that both see the same machine: on a
+    shared one, hmmlearn's own time varied by 30 % between minutes."""
+    x = vb.simulate(n, T, seed=n + T)
+    lengths = np.full(n, T)
+    params = vb.preset()
+    path = vb.HmmlearnPath("scaling", x, lengths)
+    theirs, ours = [], []
+    for _ in range(repeats):
+        theirs.append(vb.measure(path.estep, path.mstep, params, 1, budget=60.0))
+        ours.append(vb.engine_row(x, lengths, params, 1, budget=60.0, fused=None))
+    ref = float(np.median([r["iter"] for r in theirs]))
+    mine = float(np.median([r["iter"] for r in ours]))
+    agree = abs(ours[0]["ll"] - theirs[0]["ll"]) <= 1e-8 * abs(theirs[0]["ll"])
+    return {"hmmlearn": ref, "fabdsl": mine, "fused": ours[0]["fused"], "ratio": mine / ref,
+            "agree": agree}
+
+
+def same_fit(a, b) -> bool:
+    """Bit for bit: criterion, history, posterior and every emission parameter."""
+    if a.wfic != b.wfic or [h.get("wfic") for h in a.history] != \
+            [h.get("wfic") for h in b.history]:
+        return False
+    if not (np.array_equal(a.states, b.states) and np.array_equal(a.q, b.q)):
+        return False
+    return all(np.array_equal(pa[key], pb[key])
+               for pa, pb in zip(a.params["emissions"], b.params["emissions"], strict=True)
+               for key in pa)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="the series to 10^6 only (no memory target)")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    blas = vb.limit_blas(1)
+    from fabdsl.engine import fb_compiled
+
+    if not fb_compiled.available():
+        sys.exit("the targets need numba: pip install 'fabdsl[fast]' (make bench does)")
+    print(vb.machine() + f", BLAS threads: {blas}")
+    vb.warm_up()
+    rows = []
+
+    for n, T in ((400, 30), (1, 1_000_000)):
+        r = iteration_ratio(n, T, args.repeats)
+        engine = "fused E-step" if r["fused"] else "compiled kernel"
+        rows.append((f"EM iteration <= 1/3 of hmmlearn scaling, {n} x {T}",
+                     f"{r['fabdsl']:.4f} s vs {r['hmmlearn']:.4f} s ({engine}): "
+                     f"{r['ratio']:.3f}" + ("" if r["agree"] else "; log-likelihoods DISAGREE"),
+                     r["ratio"] <= 1 / 3 and r["agree"]))
+
+    model, data = paper_scale.paper_data()
+    times, one = paper_scale.time_fits(model, data, "auto", 1, 1, 3)
+    median = times[1]
+    rows.append(("paper-scale fit < 2 s (n·T = 12 000, K from 8, one restart)",
+                 f"{median:.2f} s median of 3 ({times[0]:.2f}-{times[-1]:.2f}); K = "
+                 f"{one.n_states}, wfic {one.wfic:.2f}", median < 2.0))
+    times3, _ = paper_scale.time_fits(model, data, "auto", 3, 1, 1)
+    rows.append(("  the same with 3 restarts (fd.fit's default), for reference",
+                 f"{times3[0]:.2f} s", None))
+    _, two = paper_scale.time_fits(model, data, "auto", 1, 2, 1)
+    rows.append(("jobs=2 gives the serial fit bit for bit", "criterion, history, q, "
+                 "parameters compared", same_fit(one, two)))
+
+    top = 6 if args.quick else 7
+    series = [scaling.run_size(10**e, 3, "auto") for e in range(4, top + 1)]
+    steps = np.array([r["steps"] for r in series], dtype=float)
+    secs = np.array([r["iteration_s"] for r in series])
+    slope = float(np.polyfit(np.log(steps), np.log(secs), 1)[0])
+    per_step = ", ".join(f"10^{e}: {1e9 * r['iteration_s'] / r['steps']:.0f}"
+                         for e, r in zip(range(4, top + 1), series, strict=True))
+    rows.append(("time linear in n·T (slope of log time on log n·T <= 1.1)",
+                 f"slope {slope:.2f}; ns per step {per_step}", slope <= 1.1))
+    if not args.quick:
+        peak = series[-1]["peak_rss_mib"]
+        rows.append(("10^7 steps at K = 8 under 4 GiB peak memory",
+                     f"{peak:.0f} MiB ({'fused E-step' if series[-1]['fused'] else 'compiled'})",
+                     peak < 4 * GIB))
+
+    print("\n| target | measured | met |\n|---|---|---|")
+    for target, measured, met in rows:
+        print(f"| {target} | {measured} | {'' if met is None else 'yes' if met else 'NO'} |")
+    if not all(met for _, _, met in rows if met is not None):
+        sys.exit("not every target is met")
+
+
+if __name__ == "__main__":
+    main()
