@@ -241,11 +241,12 @@ def gaussian_model():
     return fd.load_model(m)
 
 
-def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
-               budget: float, fused: bool | None = False) -> dict:
-    """The fabdsl engine on the Gaussian HMM declaration, from the preset parameters;
-    with `fused`, the engine `fd.fit` picks on long data (`kernel="fused"`); with None,
-    the engine `fd.fit` picks for these data (``kernel="auto"``)."""
+def engine_runner(x: np.ndarray, lengths: np.ndarray, params: dict,
+                  fused: bool | None = False) -> Callable[[], dict]:
+    """One timed engine iteration at a time, on the Gaussian HMM declaration from the
+    preset parameters; with `fused`, the engine `fd.fit` picks on long data
+    (``kernel="fused"``); with None, the engine `fd.fit` picks for these data
+    (``kernel="auto"``). The engine is built, and a fused kernel compiled, once."""
     import fabdsl as fd
     from fabdsl.engine.fabps import FitOptions, PathState
     from fabdsl.engine.fused_engine import FusedEngine, make_engine
@@ -261,15 +262,14 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
              "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
     q0 = np.zeros(x.shape + (K,))
     w = engine.weights(states, q0)
-    if fused:  # the numba compile of the generated kernel, once per process: not timed
-        t0 = time.perf_counter()
-        engine.iterate(PathState(states, start, q0), 1)
-        took = time.perf_counter() - t0
-        if took > 1.0:
-            print(f"fabdsl engine (fused), {x.shape[0]} x {x.shape[1]}: generated kernel "
-                  f"compiled in {took:.1f} s (not timed below)")
-    e_times, it_times, spent = [], [], 0.0
-    while len(e_times) < repeats and (not e_times or spent + it_times[-1] < budget):
+    t0 = time.perf_counter()
+    engine.iterate(PathState(states, start, q0), 1)  # warm: caches, a fused kernel's compile
+    took = time.perf_counter() - t0
+    if took > 1.0:
+        print(f"fabdsl engine ({'fused' if fused else 'compiled'}), {x.shape[0]} x "
+              f"{x.shape[1]}: first iteration (compiling) {took:.1f} s (not timed)")
+
+    def one() -> dict:
         t0 = time.perf_counter()
         logs = engine.estep_logs(states, start)
         log_z = engine.estep(states, start, logs, w, q0, penalise=False)[3]
@@ -277,16 +277,29 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
         t1 = time.perf_counter()
         after = engine.iterate(PathState(states, start, q0), 1)
         t2 = time.perf_counter()
-        e_times.append(t1 - t0)
-        it_times.append(t2 - t1)
-        spent += t2 - t0
-    p = after.params
-    new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],
-           "means": p["emissions"][0]["loc"][:, 0], "sds": p["emissions"][0]["scale"][:, 0]}
-    return {"path": "fabdsl engine (fused)" if fused else "fabdsl engine", "fused": fused,
-            "estep": float(np.median(e_times)),
-            "iter": float(np.median(it_times)), "runs": len(e_times), "ll": float(log_z),
-            "params": new}
+        p = after.params
+        new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],
+               "means": p["emissions"][0]["loc"][:, 0], "sds": p["emissions"][0]["scale"][:, 0]}
+        return {"estep": t1 - t0, "iter": t2 - t1, "ll": float(log_z), "params": new,
+                "fused": fused}
+
+    return one
+
+
+def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
+               budget: float, fused: bool | None = False) -> dict:
+    """Median E-step and iteration of `engine_runner` over repeats (fewer if over the
+    time budget)."""
+    one = engine_runner(x, lengths, params, fused)
+    runs, spent = [], 0.0
+    while len(runs) < repeats and (not runs or spent + runs[-1]["iter"] < budget):
+        runs.append(one())
+        spent += runs[-1]["estep"] + runs[-1]["iter"]
+    last = runs[-1]
+    return {"path": "fabdsl engine (fused)" if last["fused"] else "fabdsl engine",
+            "fused": last["fused"], "estep": float(np.median([r["estep"] for r in runs])),
+            "iter": float(np.median([r["iter"] for r in runs])), "runs": len(runs),
+            "ll": last["ll"], "params": last["params"]}
 
 
 def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
