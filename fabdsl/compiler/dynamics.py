@@ -262,7 +262,7 @@ class NearestRankTransition:
         """
         wanted = set(values.tolist())
         for key, (ranks, index) in reversed(self._patterns_seen.items()):
-            if not wanted <= set(key) or len(wanted) == len(key):
+            if not wanted <= set(key):
                 continue
             pos = {v: i for i, v in enumerate(key)}
             keep = np.array([pos[v] for v in values.tolist()])
