@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fabdsl.reductions import column_sums, weighted_column_sums
+from fabdsl.reductions import column_sums, total_dot, weighted_column_sums
 
 
 @pytest.mark.parametrize("shape", [(400, 30, 8), (7, 1, 3), (0, 5, 4), (12000, 2)])
@@ -25,3 +25,9 @@ def test_non_contiguous_and_boolean_inputs():
     mask = rng.uniform(size=(50, 10)) > 0.5
     np.testing.assert_allclose(column_sums(a), a.sum(axis=(0, 1)), rtol=1e-12)
     np.testing.assert_allclose(weighted_column_sums(mask, a), a[mask].sum(axis=0), rtol=1e-12)
+
+
+def test_total_dot_equals_numpy():
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(2, 40, 30, 5))
+    assert total_dot(a, b) == pytest.approx(float(np.sum(a * b)), rel=1e-12)

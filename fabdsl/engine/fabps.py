@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..reductions import column_sums
+from ..reductions import column_sums, total_dot
 from . import fb_compiled
 from .criterion import PenaltyTerm, fab_scales, penalty
 from .forward_backward import forward_backward
@@ -234,7 +234,8 @@ class Engine:
         """sum q log p*, term by term: the combined (n, T, K) array is never made."""
         # per step first, then weighted: a third faster than einsum's three-operand loop
         return float(sum(np.einsum("ntk,ntk->nt", q, lg).ravel() @ w.ravel() if e.weighted
-                         else _dot(q, lg) for e, lg in zip(self.p.emissions, logs, strict=True)))
+                         else total_dot(q, lg)
+                         for e, lg in zip(self.p.emissions, logs, strict=True)))
 
     def tilted_log_star(self, logs, w, terms, scales) -> np.ndarray:
         """log p* plus the FAB factors of `terms` at `scales`: the E-step's emission term,
@@ -276,7 +277,7 @@ class Engine:
                 log_e, log_p0, lambda t0, t1: trans.matrices(tp, values, t0, t1),
                 self.p.lengths, lambda t0, t1, xi: trans.accumulate(stats, t0, t1, xi),
             )
-        return q, stats, _dot(q, log_e), q[:, 0].sum(axis=0), float(np.sum(log_z))
+        return q, stats, total_dot(q, log_e), self.first_steps(q), float(np.sum(log_z))
 
     def expected_from(self, dot: float, first: np.ndarray, trans_stats, params) -> float:
         """E_q[log p*] from its sums: the emissions' `dot`, the first steps' posterior and
@@ -474,13 +475,6 @@ def gaps_from(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     upper = np.triu(np.ones((K, K), dtype=bool), 1)
     gaps[upper] = num[upper] / np.maximum(den[upper], 1e-300)
     return gaps
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    """sum(a * b) without the (n, T, K) product."""
-    # einsum's own loop: no temporary, and no BLAS call (OpenBLAS threads spinning on a
-    # busy machine made np.vdot 100 times slower here)
-    return float(np.einsum("ijk,ijk->", a, b))
 
 
 def renormalise(q: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -285,7 +285,8 @@ def _forward_second(m, L, logpdf, stats, xs, obs, dense, coef, oterm, dterm, sco
                 norm += g[k]
             ig = 1.0 / max(norm, TINY)
             # the posterior g * ig, reduced; written out here, not in a helper: as a jitted
-            # helper called per step it was not inlined, and this pass took twice as long
+            # helper called per step it was not inlined, and this pass took twice as long;
+            # inlined by numba (inline="always"), 10-15 % longer (1 x 10^6, one thread)
             base = j * K
             if dense or obs[t]:
                 for k in range(K):
@@ -373,7 +374,8 @@ def _backward_first(m, L, logpdf, stats, xs, obs, dense, coef, oterm, dterm, sco
                 for i in range(K):
                     beta[i] = bp[i] * r
             # the posterior g * ig, reduced; written out here, not in a helper: as a jitted
-            # helper called per step it was not inlined, and this pass took twice as long
+            # helper called per step it was not inlined, and this pass took twice as long;
+            # inlined by numba (inline="always"), 10-15 % longer (1 x 10^6, one thread)
             base = j * K
             if dense or obs[t]:
                 for k in range(K):
