@@ -5,7 +5,7 @@ on), data simulated from `examples/gaussian_hmm.truth.json` and written as S sha
 .npz files. From the same seeded start, N iterations run
 
 - locally: `Engine.iterate` on the data in one piece;
-- on Dask: `ShardedEngine.iterate` with the shards held by a `LocalCluster` of W worker
+- on Dask: `Engine.iterate` on a backend whose shards a `LocalCluster` of W worker
   processes (one thread each), every posterior kept on its worker;
 
 and the table gives seconds per iteration, their ratio, the criterion's relative
@@ -46,7 +46,6 @@ def main() -> None:
     import fabdsl as fd
     from fabdsl.engine import dask_shards
     from fabdsl.engine.fabps import Engine, FitOptions
-    from fabdsl.engine.sharded import ShardedEngine
 
     model = fd.load_model(ROOT / "models" / "gaussian_hmm.py")
     n = args.steps // args.length
@@ -74,8 +73,9 @@ def main() -> None:
         with distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1,
                                       dashboard_address=None) as cluster, \
                 distributed.Client(cluster) as client:
-            shards, template, _ = dask_shards.open_shards(client, model, paths, opts)
-            engine = ShardedEngine(shards, template, opts)
+            backend, _ = dask_shards.open_shards(client, model, paths, opts.kernel)
+            shards = backend.parts
+            engine = Engine(backend.p, opts, backend=backend)
             trips = collections.Counter()
             gather = shards.gather
 

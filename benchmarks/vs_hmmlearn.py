@@ -248,19 +248,17 @@ def engine_runner(x: np.ndarray, lengths: np.ndarray, params: dict,
     (``kernel="fused"``); with None, the engine `fd.fit` picks for these data
     (``kernel="auto"``). The engine is built, and a fused kernel compiled, once."""
     import fabdsl as fd
-    from fabdsl.engine.fabps import FitOptions, PathState
-    from fabdsl.engine.fused_engine import FusedEngine, make_engine
+    from fabdsl.engine.fabps import Engine, FitOptions, PathState
 
     model = gaussian_model()
     kernel = "auto" if fused is None else "fused" if fused else "compiled"
-    engine = make_engine(model.bind(fd.load_data({"observations": x, "lengths": lengths},
-                                                 model)),
-                         FitOptions(criterion="ml", kernel=kernel))
-    fused = isinstance(engine, FusedEngine)
+    engine = Engine(model.bind(fd.load_data({"observations": x, "lengths": lengths}, model)),
+                    FitOptions(criterion="ml", kernel=kernel))
+    fused = engine.kernel == "fused"
     states = np.arange(K)
     start = {"emissions": [{"loc": params["means"][:, None], "scale": params["sds"][:, None]}],
              "transition": {"probs": params["A"][None]}, "initial": {"probs": params["p0"]}}
-    q0 = np.zeros(x.shape + (K,))
+    q0 = engine.posterior(np.zeros(x.shape + (K,)))  # uniform: an ML E-step does not read it
     w = engine.weights(states, q0)
     t0 = time.perf_counter()
     engine.iterate(PathState(states, start, q0), 1)  # warm: caches, a fused kernel's compile
@@ -272,7 +270,7 @@ def engine_runner(x: np.ndarray, lengths: np.ndarray, params: dict,
     def one() -> dict:
         t0 = time.perf_counter()
         logs = engine.estep_logs(states, start)
-        log_z = engine.estep(states, start, logs, w, q0, penalise=False)[3]
+        log_z = engine.estep(states, start, logs, w, q0, penalise=False).log_z
         del logs  # the E-step's arrays are not the iteration's
         t1 = time.perf_counter()
         after = engine.iterate(PathState(states, start, q0), 1)

@@ -97,7 +97,7 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     dask
         A Dask scheduler address or `distributed.Client`: `data` is then one or more .npz
         files (shards of sequences) that the workers read, and the E-step and the M-step's
-        sums run beside the data (`fabdsl.engine.sharded`); the result equals the local
+        sums run beside the data (`fabdsl.engine.backend`); the result equals the local
         fit up to the order of additions. Needs the `dask` extra.
     """
     model = load_model(model)
@@ -114,33 +114,25 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
                          progress, options)
     opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, options)
     bound = model.bind(data)
-    if opts.kernel == "fused":
-        from .engine.fused_engine import fusable
-
-        reason = fusable(bound)
-        if reason is not None:
-            raise FabdslError(f"{model.where}: kernel 'fused' is not available for this "
-                              f"model: {reason}")
+    try:
+        engine = Engine(bound, opts, progress)
+    except ValueError as exc:  # a kernel the model cannot use
+        raise FabdslError(f"{model.where}: {exc}") from None
     started = time.perf_counter()
-    outcome = run_search(bound, opts, progress)
-    log_lik = Engine(bound, FitOptions(criterion="ml")).log_likelihood(outcome.best)
-    return _result(model, opts, outcome, log_lik, time.perf_counter() - started,
-                   Engine(bound, opts),
+    outcome = run_search(engine)
+    log_lik = engine.log_likelihood(outcome.best)
+    return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
                    {"source": data.source, "n_sequences": data.n_sequences,
                     "n_steps": data.n_steps, "max_length": data.max_length},
-                   q=outcome.best.q)
+                   q=engine.posterior_array(outcome.best.q))
 
 
 def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult:
     from .engine import dask_shards
-    from .engine.sharded import ShardedEngine
 
     if opts.jobs > 1:
         raise FabdslError("jobs > 1 with a Dask cluster: the cluster's workers run the "
                           "shards in parallel; leave jobs at 1")
-    if opts.kernel == "fused":
-        raise FabdslError("kernel 'fused' is not available on a Dask cluster; the shards "
-                          "use the compiled kernel")
     try:
         client = dask_shards.connect(address)
     except ImportError as exc:
@@ -150,20 +142,20 @@ def _fit_on_dask(model, paths, address, opts: FitOptions, progress) -> FitResult
     owned = client is not address  # connected here from an address: closed here too
     started = time.perf_counter()
     try:
-        shards, template, counts = dask_shards.open_shards(client, model, paths, opts)
         try:
-            try:
-                engine = ShardedEngine(shards, template, opts, progress)
-            except ValueError as exc:  # a family that cannot be sharded
-                raise FabdslError(f"{model.where}: {exc}") from None
-            outcome = run_search(None, opts, progress, engine=engine)
+            backend, counts = dask_shards.open_shards(client, model, paths, opts.kernel)
+        except ValueError as exc:  # a family or kernel the shards cannot run
+            raise FabdslError(f"{model.where}: {exc}") from None
+        engine = Engine(backend.p, opts, progress, backend)
+        try:
+            outcome = run_search(engine)
             log_lik = engine.log_likelihood(outcome.best)
         finally:
-            shards.close()
+            engine.close()
     finally:
         if owned:
             client.close()
-    facts = engine.facts
+    facts = engine.data.facts
     return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
                    {"source": f"data files {', '.join(map(str, paths))} on Dask",
                     "n_sequences": int(sum(counts)),

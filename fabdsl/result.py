@@ -200,8 +200,7 @@ def _finite(obj):
 def model_log_likelihood(compiled, data, states, params) -> float:
     """Observed-data log-likelihood of `data` under the given parameters."""
     engine = Engine(compiled.bind(data), FitOptions(criterion="ml"))
-    state = PathState(np.asarray(states), params, np.zeros(data.mask.shape + (len(states),)))
-    return engine.log_likelihood(state)
+    return engine.log_likelihood(PathState(np.asarray(states), params, None))
 
 
 def read_result(path: str | Path, what: str = "result file") -> dict:

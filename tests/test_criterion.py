@@ -246,18 +246,19 @@ def test_estep_and_criterion_match_enumeration(case):
     rng = np.random.default_rng(100 + case)
     mask = data.mask
     q_prev = rng.dirichlet(np.ones(K), size=(len(LENGTHS), T)) * mask[..., None]
+    post_prev = engine.posterior(q_prev)
 
-    w = engine.weights(states, q_prev)
+    w = engine.weights(states, post_prev)
     w_ref = spec_weights(criterion, values, q_prev, act, mask)
-    np.testing.assert_allclose(w, w_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(w.parts[0], w_ref, rtol=1e-12, atol=1e-12)
 
     # the D's the engine penalises with are the spec's counts
     D_eta, D_lam, D_theta, groups = counts(kind, K)
-    terms = engine.penalty_terms(K, w)
+    dims = engine.penalty_dims(K)
     if criterion == "ml":
-        assert terms == [] and engine.global_penalty(K) == 0.0
+        assert dims == [] and engine.global_penalty(K) == 0.0
     else:
-        got = {t.label: t.D for t in terms}
+        got = dict(dims)
         np.testing.assert_array_equal(got["observation"], np.full(K, D_eta))
         np.testing.assert_array_equal(got["action"], np.full(K, D_theta))
         np.testing.assert_array_equal(got.get("transition", np.zeros(K)), np.full(K, D_lam))
@@ -266,19 +267,21 @@ def test_estep_and_criterion_match_enumeration(case):
 
     params = random_params(kind, K, rng)
     logs = engine.emission_logs(states, params)
-    q, stats, H, log_z = engine.estep(states, params, logs, w, q_prev, criterion != "ml")
-    q_bf, log_z_bf, value_bf = brute_force(kind, criterion, values, obs, act, w, params, params,
-                                           q_prev)
-    np.testing.assert_allclose(q, q_bf, rtol=0, atol=1e-10)
+    res = engine.estep(states, params, logs, w, post_prev, criterion != "ml")
+    q, stats, H, log_z = res.q, res.trans_stats, res.entropy, res.log_z
+    q_bf, log_z_bf, value_bf = brute_force(kind, criterion, values, obs, act, w.parts[0],
+                                           params, params, q_prev)
+    np.testing.assert_allclose(engine.posterior_array(q), q_bf, rtol=0, atol=1e-10)
     assert log_z == pytest.approx(log_z_bf, rel=1e-10, abs=1e-10)
     value = engine.criterion(states, q, w, H, stats, params, logs)
     assert value == pytest.approx(value_bf, rel=1e-10, abs=1e-10)
 
     # the criterion at other parameters (those of the next M-step), same posterior
-    new = engine.mstep(states, q, w, stats, params)
+    new = engine.mstep(states, q, w, stats, params, res)
     new_logs = engine.emission_logs(states, new)
     value_new = engine.criterion(states, q, w, H, stats, new, new_logs)
-    *_, value_new_bf = brute_force(kind, criterion, values, obs, act, w, params, new, q_prev)
+    *_, value_new_bf = brute_force(kind, criterion, values, obs, act, w.parts[0], params, new,
+                                   q_prev)
     assert value_new == pytest.approx(value_new_bf, rel=1e-10, abs=1e-10)
     # the M-step maximises E_q[log p*], so the criterion cannot drop at fixed q
     assert value_new >= value - 1e-9 * abs(value)
@@ -295,12 +298,13 @@ def test_criterion_of_untilted_posterior(kind):
     params = random_params(kind, 3, rng)
     w = engine.weights(states, None)
     logs = engine.emission_logs(states, params)
-    q_plain, stats, H, _ = engine.estep(states, params, logs, w, None, penalise=False)
-    value = engine.criterion(states, q_plain, w, H, stats, params, logs)
-    q_bf, _, value_ml = brute_force(kind, "ml", cm.values, obs, act, w, params, params, None)
-    np.testing.assert_allclose(q_plain, q_bf, rtol=0, atol=1e-10)
+    res = engine.estep(states, params, logs, w, None, penalise=False)
+    value = engine.criterion(states, res.q, w, res.entropy, res.trans_stats, params, logs)
+    q_bf, _, value_ml = brute_force(kind, "ml", cm.values, obs, act, w.parts[0], params, params,
+                                    None)
+    np.testing.assert_allclose(engine.posterior_array(res.q), q_bf, rtol=0, atol=1e-10)
     D_eta, D_lam, D_theta, groups = counts(kind, 3)
-    N, Ndep, W = occupancies(q_bf, w)
+    N, Ndep, W = occupancies(q_bf, w.parts[0])
     pen = (np.sum(0.5 * D_eta * np.log(N)) + np.sum(0.5 * D_lam * np.log(Ndep))
            + np.sum(0.5 * D_theta * np.log(W)) + sum(0.5 * D * np.log(g) for D, g in groups))
     assert value == pytest.approx(value_ml - pen, rel=1e-10)
@@ -331,5 +335,6 @@ def test_recorded_reward_weights(discount):
     ref = np.where(mask, Q - Q[mask].min(), 0.0)
     ref /= ref[mask].mean()
     q = rng.dirichlet(np.ones(2), size=(n, T)) * mask[..., None]
-    np.testing.assert_allclose(engine.weights(np.arange(2), q), ref, rtol=1e-12, atol=1e-12)
-    assert np.all(engine.weights(np.arange(2), q)[mask] >= 0)
+    w = engine.weights(np.arange(2), engine.posterior(q)).parts[0]
+    np.testing.assert_allclose(w, ref, rtol=1e-12, atol=1e-12)
+    assert np.all(w[mask] >= 0)

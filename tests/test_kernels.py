@@ -60,10 +60,11 @@ def test_estep_agrees_with_numpy(case):
     logs = numpy_engine.estep_logs(state.states, state.params)
     a = numpy_engine.estep(state.states, state.params, logs, w, state.q)
     b = compiled_engine.estep(state.states, state.params, logs, w, state.q)
-    np.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-10)  # q
-    np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-9)  # transition statistics
-    assert b[2] == pytest.approx(a[2], rel=1e-10)  # entropy
-    assert b[3] == pytest.approx(a[3], rel=1e-12)  # log Z
+    np.testing.assert_allclose(compiled_engine.posterior_array(b.q),
+                               numpy_engine.posterior_array(a.q), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.trans_stats, a.trans_stats, rtol=1e-10, atol=1e-9)
+    assert b.entropy == pytest.approx(a.entropy, rel=1e-10)
+    assert b.log_z == pytest.approx(a.log_z, rel=1e-12)
 
 
 @pytest.mark.parametrize("case", ["nearest-rank", "tabular by action"])

@@ -125,9 +125,10 @@ def test_ml_bound_at_the_posterior_is_the_log_likelihood():
     cm, data, engine, states, params, _ = tiny_problem(seed=2, K=3)
     logs = engine.estep_logs(states, params)
     w = engine.weights(states, None)
-    q, stats, H, log_z = engine.estep(states, params, logs, w, None, penalise=False)
+    res = engine.estep(states, params, logs, w, None, penalise=False)
+    log_z = res.log_z
     bound = engine.bound_logs(states, params, params)
-    value = engine.criterion(states, q, w, H, stats, params, bound)
+    value = engine.criterion(states, res.q, w, res.entropy, res.trans_stats, params, bound)
     expected = brute_force_loglik(cm, data, states, params)
     assert log_z == pytest.approx(expected, rel=1e-10)
     assert value == pytest.approx(expected, rel=1e-10)
@@ -199,8 +200,8 @@ def test_result_parameters_round_trip_and_simulate():
     assert len(obj["states"][1]["policy"]["components"]) == 2
     states2, params2 = params_from_json(cm, json.loads(json.dumps(obj)), "round trip")
     values = cm.values[states]
-    np.testing.assert_allclose(engine.emission_logs(states2, params2)[1],
-                               engine.emission_logs(states, params)[1], rtol=1e-12)
+    np.testing.assert_allclose(engine.emission_logs(states2, params2).parts[0][1],
+                               engine.emission_logs(states, params).parts[0][1], rtol=1e-12)
     out = simulate(cm, states2, params2, 200, 5, rng)
     assert out["actions"].shape == (200, 5) and np.isfinite(out["actions"]).all()
     assert set(np.unique(out["states"])) <= set(states.tolist()) and values.size == 2

@@ -126,10 +126,10 @@ def test_weights_are_fixed_along_the_path():
     """Recorded rewards: the weights do not depend on q (the premise of the guarantee)."""
     engine = engine_for("recorded", "wfic")
     state = engine.start(np.random.default_rng(1))
-    w0 = engine.weights(state.states, state.q).copy()
+    w0 = engine.weights(state.states, state.q).parts[0].copy()
     state = engine.iterate(state, 5)
-    np.testing.assert_array_equal(engine.weights(state.states, state.q), w0)
-    assert np.ptp(w0[engine.mask]) > 0
+    np.testing.assert_array_equal(engine.weights(state.states, state.q).parts[0], w0)
+    assert np.ptp(w0[engine.p.mask]) > 0
 
 
 def test_accepted_moves_raise_the_criterion():

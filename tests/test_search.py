@@ -25,20 +25,22 @@ def test_merge_adds_posteriors_and_keeps_the_larger_state():
     engine, state = _duplicated_state_fit()
     k1, k2 = closest_pairs(engine, state, 1)[0]
     cand = merge(engine, state, k1, k2)
-    occ = state.q.sum(axis=(0, 1))
+    occ = state.q.occupancy
     keep, gone = (k1, k2) if occ[k1] >= occ[k2] else (k2, k1)
     assert cand.K == state.K - 1
     assert state.states[keep] in cand.states and state.states[gone] not in cand.states
     pos = list(cand.states).index(state.states[keep])
-    assert np.allclose(cand.q[..., pos], state.q[..., keep] + state.q[..., gone])
-    assert np.allclose(cand.q.sum(-1)[engine.mask], 1.0)
+    q, merged = engine.posterior_array(state.q), engine.posterior_array(cand.q)
+    assert np.allclose(merged[..., pos], q[..., keep] + q[..., gone])
+    assert np.allclose(merged.sum(-1)[engine.p.mask], 1.0)
+    np.testing.assert_allclose(cand.q.occupancy, merged.sum(axis=(0, 1)), rtol=1e-12)
 
 
 def test_delete_renormalises_over_the_others():
     engine, state = _duplicated_state_fit()
     cand = delete(engine, state, 0)
     assert cand.K == state.K - 1 and state.states[0] not in cand.states
-    assert np.allclose(cand.q.sum(-1)[engine.mask], 1.0)
+    assert np.allclose(engine.posterior_array(cand.q).sum(-1)[engine.p.mask], 1.0)
 
 
 def test_search_with_merges_reaches_three_states_and_each_move_raises_fic():

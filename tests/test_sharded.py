@@ -1,6 +1,7 @@
 """Fits on data in shards of sequences equal fits on the data in one piece.
 
-In this process (`Shards`): the sharded coordinator against the local engine, for closed-
+In this process (`InProcess` parts): the engine on a split backend against the engine on
+the data in one part, for closed-
 form and numerical M-steps, state-dependent reward weights, nearest-rank and by-action
 transitions. On a Dask `LocalCluster` (two worker processes): `fd.fit(..., dask=client)`
 on .npz shards against `fd.fit` on the same sequences in one file, to 1e-10.
@@ -13,9 +14,9 @@ import pytest
 
 import fabdsl as fd
 from fabdsl.engine import init
+from fabdsl.engine.backend import InProcess, split_backend
 from fabdsl.engine.fabps import Engine, FitOptions
 from fabdsl.engine.search import run_restart
-from fabdsl.engine.sharded import ShardedEngine, Shards, ShardWorker
 from fabdsl.engine.weights import apply_weights, combine_summaries, transform, weight_summary
 from fabdsl.errors import DataError, FabdslError
 
@@ -62,10 +63,8 @@ CASES = {
 
 
 def _in_process(model, data, opts, n_shards=3):
-    cuts = np.array_split(np.arange(data.n_sequences), n_shards)
-    workers = [ShardWorker(model.bind(data.sequences(c, f"shard {i}")), opts, int(c[0]))
-               for i, c in enumerate(cuts)]
-    return ShardedEngine(Shards(workers), model.bind(workers[0].head()), opts)
+    split = split_backend(model, data, opts, n_shards)
+    return Engine(split.p, opts, backend=split)
 
 
 def _assert_same_params(a, b, rtol):
@@ -95,7 +94,7 @@ def test_sharded_fit_equals_local_fit(case):
     assert state.wfic == pytest.approx(local.wfic, rel=1e-10)
     assert len(state.history) == len(local.history)
     _assert_same_params(state.params, local.params, 1e-8)
-    np.testing.assert_allclose(state.q.occupancy, local.q.sum(axis=(0, 1)), rtol=1e-9)
+    np.testing.assert_allclose(state.q.occupancy, local.q.occupancy, rtol=1e-9)
     assert sharded.log_likelihood(state) == pytest.approx(
         Engine(model.bind(data), opts).log_likelihood(local), rel=1e-10)
 
@@ -106,10 +105,12 @@ def test_initial_posterior_does_not_depend_on_the_split(method):
     data = fd.load_data(ROOT / "examples" / "paper_synthetic.npz", model)
     opts = FitOptions(max_states=5)
     states = np.arange(5)
-    whole = Engine(model.bind(data), opts).initial_q(states, np.random.default_rng(7), method)
+    engine = Engine(model.bind(data), opts)
+    whole = engine.posterior_array(engine.data.initial_q(states, np.random.default_rng(7),
+                                                         method))
     sharded = _in_process(model, data, opts, n_shards=4)
-    parts = sharded.initial_q(states, np.random.default_rng(7), method)
-    for cut, q in zip(np.array_split(np.arange(data.n_sequences), 4), parts.handles,
+    parts = sharded.data.initial_q(states, np.random.default_rng(7), method)
+    for cut, q in zip(np.array_split(np.arange(data.n_sequences), 4), parts.parts,
                       strict=True):
         T = q.shape[1]
         np.testing.assert_allclose(q, whole[cut, :T], rtol=1e-12, atol=1e-15)
@@ -208,6 +209,22 @@ def test_dask_fit_equals_local_fit(client, tmp_path, case):
     assert fd.read_result(out)["n_states"] == local.n_states
 
 
+def test_dask_fit_with_the_fused_kernel_equals_local_fit(client, tmp_path):
+    pytest.importorskip("numba")
+    path, truth, n, T, criterion, K = CASES["gauss-fic"]
+    model = fd.load_model(path)
+    arrays = _simulated(model, truth, n, T, seed=9)
+    paths = [str(p) for p in _write_shards(arrays, tmp_path, 2)]
+    kwargs = dict(criterion=criterion, max_states=3, restarts=1, seed=2, max_iter=30,
+                  kernel="fused")
+    local = fd.fit(model, arrays, **kwargs)
+    remote = fd.fit(path, paths, dask=client, **kwargs)
+    assert remote.n_states == local.n_states
+    assert remote.wfic == pytest.approx(local.wfic, rel=1e-10)
+    assert remote.train_log_likelihood == pytest.approx(local.train_log_likelihood, rel=1e-10)
+    _assert_same_params(remote.params, local.params, 1e-8)
+
+
 def test_dask_numerical_mstep_sums_objective_over_shards(client, tmp_path):
     path, truth, n, T, criterion, K = CASES["student-wfic"]
     model = fd.load_model(path)
@@ -231,8 +248,9 @@ def test_dask_errors_name_what_is_wrong(client, tmp_path):
         fd.fit(GAUSS, paths, dask=client, criterion="bic")
     with pytest.raises(FabdslError, match="jobs"):
         fd.fit(GAUSS, paths, dask=client, jobs=2)
-    with pytest.raises(FabdslError, match="kernel 'fused' is not available on a Dask"):
-        fd.fit(GAUSS, paths, dask=client, kernel="fused")
+    with pytest.raises(FabdslError, match="kernel 'fused' is not available for this model"):
+        fd.fit(PAPER, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
+               kernel="fused", restarts=1)
     mixture = ROOT / "models" / "paper_synthetic_mixture.py"
     with pytest.raises(FabdslError, match="cannot be fitted on sharded data"):
         fd.fit(mixture, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
@@ -275,13 +293,13 @@ def test_the_first_mstep_sum_comes_with_the_estep(monkeypatch):
     opts = FitOptions(criterion="fic", max_states=3)
     sharded = _in_process(model, data, opts)
     calls = []
-    run = Shards.run
+    run = InProcess.run
 
     def counted(self, name, *args):
         calls.append(name)
         return run(self, name, *args)
 
-    monkeypatch.setattr(Shards, "run", counted)
+    monkeypatch.setattr(InProcess, "run", counted)
     state = sharded.start(np.random.default_rng(0))
     calls.clear()
     after = sharded.iterate(state, 3, tol=0.0)

@@ -8,7 +8,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..engine.problem import Emission
-from ..reductions import column_sums
 
 if TYPE_CHECKING:
     from .family import CompiledFamily
@@ -19,11 +18,23 @@ CHUNK = 2**16  # rows of data per vectorised log-density evaluation
 @dataclass
 class FusedPass:
     """What a fused pass leaves for the M-step and the criterion: the kernel's sums (a
-    `fabdsl.engine.fb_fused.FusedResult`, which the engine reads too) and the centres
-    the statistics were taken at."""
+    `fabdsl.engine.fb_fused.FusedResult`) and the centres its statistics were taken at.
+
+    The sums of the parts of sharded data add up (`+`), the parts' passes having been
+    given the same centres."""
 
     result: object
     centres: np.ndarray | None
+
+    def without_posterior(self) -> FusedPass:
+        """The sums alone, small enough to travel: no posterior, log Z summed."""
+        r = self.result
+        return FusedPass(r._replace(q=None, log_z=np.array([np.sum(r.log_z)])), self.centres)
+
+    def __add__(self, other: FusedPass) -> FusedPass:
+        a, b = self.result, other.result
+        added = type(a)(*[None if x is None else x + y for x, y in zip(a, b, strict=True)])
+        return FusedPass(added, self.centres)
 
 
 def floor_of(spread: np.ndarray) -> np.ndarray:
@@ -35,7 +46,7 @@ class FamilyEmission(Emission):
     """One plain family's term of the per-step emission, on its data column.
 
     Its M-step is a family's `solve` on sums over the rows (`partial`), so the same code
-    fits data held in one piece (`mstep`) and data in shards (`fabdsl.engine.sharded`).
+    fits data held in one piece (`mstep`) and data in shards (`fabdsl.engine.backend`).
     """
 
     distributable = True
@@ -99,42 +110,53 @@ class FamilyEmission(Emission):
             return ("centres",)
         return ("statistics", np.zeros((K, self.fam.width)))
 
-    # ---- the fused E-step (fabdsl.engine.fused_engine) ----------------------------------
+    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
+        """The smallest scale the M-step may return, from the data's spread (all parts)."""
+        return floor_of(spread)
+
+    # ---- the fused E-step (the `fused` kernel of fabdsl.engine.parts) -------------------
     def fusable(self) -> bool:
         from .fused import try_fused_functions
 
         return self.fam.mstep is not None and self.fam.mstep.kind == "closed-form" and \
             try_fused_functions(self.fam) is not None
 
-    def fused_pass(self, params, values, q_prev, lengths, log_p0, A, index, log_term,
-                   depart_term, previous_sums=None):
-        """One fused forward-backward at `params`: (posterior, the pass's sums).
+    def fused_centres(self, previous: FusedPass | None, reduce, K: int) -> np.ndarray | None:
+        """(K, width) where the next pass centres its statistics (None if it does not):
+        the weighted means of the pass `previous` (that made the previous posterior), or
+        from ``reduce("centres")`` over the previous posterior; zeros without either
+        (`reduce` None). Any centre is exact; near the means, well conditioned."""
+        from .fused import fused_functions, weighted_means
 
-        `previous_sums`, of the pass that made `q_prev`, saves computing its means."""
-        from .fused import fused_estep, fused_functions, weighted_means
+        if not fused_functions(self.fam).centred:
+            return None
+        if reduce is None:
+            return np.zeros((K, self.fam.width))
+        if previous is not None and len(previous.result.first) == K:
+            return weighted_means(self.fam, previous.result, np.zeros((K, self.fam.width)))
+        total, sums = reduce("centres")
+        total = np.asarray(total)[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(total > 0, sums / np.where(total > 0, total, 1.0), 0.0)
 
-        centres = None
-        if fused_functions(self.fam).centred:  # at q_prev's weighted means: well conditioned
-            if previous_sums is not None and len(previous_sums.result.first) == len(values):
-                centres = weighted_means(self.fam, previous_sums.result,
-                                         np.zeros((len(values), self.fam.width)))
-            else:
-                w = self.rows(q_prev)
-                total = column_sums(w)[:, None]
-                means = (w.T @ self.x) / np.where(total > 0, total, 1.0)
-                centres = np.where(total > 0, means, 0.0)
+    def fused_pass(self, params, values, lengths, log_p0, A, index, log_term, depart_term,
+                   centres) -> tuple[np.ndarray, FusedPass]:
+        """One fused forward-backward at `params`, tilted by `log_term` (K,) on observed
+        steps and `depart_term` (K,) on steps that leave a state: (posterior, its sums)."""
+        from .fused import fused_estep
+
         result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,
                              centres=centres, log_term=log_term, depart_term=depart_term,
                              observed=self.observed, return_q=True)
         return result.q, FusedPass(result, centres)
 
-    def fused_mstep(self, sums, values, previous) -> dict:
-        from .fused import closed_form_params
+    def fused_partial(self, sums: FusedPass, name: str, *args):
+        """The sum `solve` asks for by `name`, from the sums of a fused pass."""
+        from .fused import FusedSums
 
-        return closed_form_params(self.fam, sums.result, values, sums.centres, previous,
-                                  self.floor)
+        return FusedSums(self.fam, sums.result, sums.centres)(name, *args)
 
-    def fused_expected(self, sums, values, params) -> float:
+    def fused_expected(self, sums: FusedPass, values, params) -> float:
         """sum q log f at `params`, q the fused pass's posterior."""
         from .fused import expected_log_density
 

@@ -202,6 +202,11 @@ class BoundModel:
     def has_policy(self) -> bool:
         return self.compiled.policy is not None
 
+    @property
+    def reward_kind(self) -> str:
+        """The declared reward: "expression", "recorded" or "none"."""
+        return self.compiled.reward_kind
+
     def _reward_source(self) -> str:
         """Recorded rewards when the data has them (spec §2), else the declared expression."""
         return "recorded" if self.data.rewards is not None else self.compiled.reward_kind

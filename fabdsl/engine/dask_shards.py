@@ -2,8 +2,9 @@
 
 Each shard is a `.npz` file that a worker reads itself: the data never pass through the
 coordinator. The worker rebuilds the model from the model file's text, loads its shard
-and keeps a `ShardWorker` in memory; every posterior, weight or log-density array stays
-on that worker as a future, and only the sums of `fabdsl.engine.sharded` travel.
+and keeps a `fabdsl.engine.parts.DataPart` in memory; every posterior, weight or
+log-density array stays on that worker as a future, and only the sums of
+`fabdsl.engine.backend` travel.
 """
 
 from __future__ import annotations
@@ -12,8 +13,8 @@ import operator
 
 import numpy as np
 
-from .fabps import FitOptions
-from .sharded import Shards, ShardWorker
+from .backend import Backend, InProcess, choose_kernel
+from .parts import DataPart
 
 _MODELS: dict = {}  # compiled models a worker process has built, by model text
 
@@ -52,26 +53,31 @@ def _count(spec, path) -> int:
     return load_data(path, _model(spec)).n_sequences
 
 
-class RemoteShardWorker(ShardWorker):
+class RemoteDataPart(DataPart):
     """A shard a worker loaded from its file; pickled as that recipe, so that a move to
     another worker reloads the file rather than shipping the arrays."""
 
-    def __init__(self, spec, path: str, options: FitOptions, first_sequence: int):
+    def __init__(self, spec, path: str, kernel_option: str, first_sequence: int):
         from ..io.data import load_data
 
         model = _model(spec)
-        super().__init__(model.bind(load_data(path, model)), options, first_sequence)
-        self.recipe = (spec, path, options, first_sequence)
+        problem = model.bind(load_data(path, model))
+        try:  # the coordinator makes the same choice on its template, and reports a refusal
+            kernel = choose_kernel(problem, kernel_option, 0)
+        except ValueError:
+            kernel = "numpy"
+        super().__init__(problem, kernel, first_sequence)
+        self.recipe = (spec, path, kernel_option, first_sequence)
 
     def __reduce__(self):
-        return RemoteShardWorker, self.recipe
+        return RemoteDataPart, self.recipe
 
 
 def _call(worker, name: str, *args):
     return getattr(worker, name)(*args)
 
 
-class DaskShards(Shards):
+class DaskShards(InProcess):
     """Shards held by Dask workers; a handle is a future of an array on the worker."""
 
     def __init__(self, client, workers: list):
@@ -117,16 +123,24 @@ def distributed_wait(futures) -> None:
         failed[0].result()  # raises the worker's error (a DataError naming the file)
 
 
-def open_shards(client, model, paths: list[str], options: FitOptions):
-    """Load each shard file on the cluster; returns the shards and a template problem
-    (the model bound to the first sequence) for the coordinator."""
+def open_shards(client, model, paths: list[str], kernel_option: str) -> tuple[Backend, list]:
+    """Load each shard file on the cluster; returns the backend over them (its template
+    the model bound to the first sequence) and each shard's number of sequences.
+
+    The kernel is chosen once for every shard: ``auto`` is the compiled kernel, and the
+    fused one is used where asked for (`choose_kernel` on the template)."""
     spec = (("source", model.source, model.where) if model.source is not None
             else ("object", model, model.where))
     paths = [str(p) for p in paths]
     counts = client.gather([client.submit(_count, spec, p, pure=False) for p in paths])
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
-    workers = [client.submit(RemoteShardWorker, spec, p, options, int(s), pure=False)
+    workers = [client.submit(RemoteDataPart, spec, p, kernel_option, int(s), pure=False)
                for p, s in zip(paths, starts, strict=True)]
     distributed_wait(workers)
     shards = DaskShards(client, workers)
-    return shards, model.bind(shards.call_one(0, "head")), counts
+    template = model.bind(shards.call_one(0, "head"))
+    try:
+        return Backend(shards, template, choose_kernel(template, kernel_option, 0)), counts
+    except ValueError:
+        shards.close()
+        raise

@@ -3,7 +3,7 @@
 Every random number that touches a step comes from a counter-based generator: a hash of
 (restart key, sequence, step, state), the sequence counted across the whole data set. The
 same restart therefore starts from the same q(0) whether the sequences sit in one array
-or in shards on a cluster (`fabdsl.engine.sharded`), and each piece below works on one
+or in shards on a cluster (`fabdsl.engine.backend`), and each piece below works on one
 part of the data, with the global quantities (feature moments, the k-means subsample and
 centres, the cluster-to-state scores) combined from the parts' sums.
 """
@@ -176,7 +176,7 @@ def posterior(problem, K: int, key: int, first_sequence: int, clusters=None) -> 
 
 
 def initial_posterior(problem, states, rng: np.random.Generator, method: str) -> np.ndarray:
-    """q(0) on data held in one piece; `fabdsl.engine.sharded` runs the same steps on
+    """q(0) on data held in one piece; `fabdsl.engine.backend` runs the same steps on
     parts and gets the same q(0)."""
     K = len(states)
     key = int(rng.integers(2**63))

@@ -1,8 +1,9 @@
 """What the engine needs from a model bound to data: the hooks, and nothing family-specific.
 
 The compiler (`fabdsl.compiler.model.BoundModel`) implements these protocols; the engine
-(`fabps.Engine`) uses nothing else. Parameters are plain dicts of arrays whose first axis
-is the state (for emissions) and are opaque to the engine.
+(`fabps.Engine`, and the per-part work of `parts.DataPart`) uses nothing else. Parameters
+are plain dicts of arrays whose first axis is the state (for emissions) and are opaque to
+the engine.
 """
 
 from __future__ import annotations
@@ -15,20 +16,30 @@ import numpy as np
 class Emission:
     """One factor of the per-step emission: an observation family or a policy.
 
-    A plain family overrides `n_free`, `log_density`, `mstep` and `restrict`. A family with
-    a latent variable of its own inside each state (a mixture policy's component, spec §4b)
-    also sets ``nested = True`` and overrides the hooks below their defaults: the engine
-    then tilts, bounds and penalises that inner latent through them without knowing what
-    it is.
+    Every family (hooks the engine always calls):
+      `n_free` / `state_dims` (the D of its penalty), `log_density`, `restrict`, and the
+      M-step as `solve` on sums: ``solve(reduce, values, previous, floor)`` asks
+      ``reduce(name, *args)`` for the sum over all parts of the data of
+      ``partial(weights, values, name, *args)``, so the same code fits data in one piece,
+      in shards, or from a fused pass's sums. `first_partial` names the sum `solve` asks
+      for first (a remote part takes it with its E-step); `column_sums`,
+      `column_spread` and `scale_floor` give the floor of its scales.
+    A family the fused kernel can run (optional): `fusable`, `fused_centres`,
+      `fused_pass`, `fused_partial`, `fused_expected`.
+    A family with a latent variable inside each state (a mixture's component, spec §4b)
+      sets ``nested = True``: the engine then tilts, bounds and penalises that inner
+      latent through `estep_log_density`, `bound_log_density` and `inner_penalty`, and
+      asks it for `moves`. While its M-step is not a sum over parts (``distributable``
+      False) the engine fits it with `mstep` on data in one part.
     """
 
     role: str
     weighted: bool  # the reward weight is an exponent on this factor (the policy)
     observed: np.ndarray  # (n, T) bool: steps this factor explains
-    nested: bool = False  # has an inner latent variable: the hooks below differ
-    # the M-step is `solve` on sums of `partial` over the rows, so the data may be sharded
-    distributable: bool = False
+    nested: bool = False  # has an inner latent variable: the nested hooks differ
+    distributable: bool = False  # the M-step is `solve` on sums of `partial`
 
+    # ---- every family ----------------------------------------------------------------
     def n_free(self) -> int:
         """Free parameters per state (D of its wFIC penalty) for a fixed-size family."""
         raise NotImplementedError
@@ -45,61 +56,68 @@ class Emission:
         """(n, T, K) log-density at each step and state, 0 where not `observed`."""
         raise NotImplementedError
 
-    def estep_log_density(self, params: dict, values: np.ndarray, penalise: bool) -> np.ndarray:
-        """The E-step's term: the log-density with any inner FAB factors folded in."""
-        return self.log_density(params, values)
-
-    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None,
-              penalise: bool = True, shrink: float = 0.0) -> dict:
-        """Weighted MLE per state from (n, T, K) weights (q, or w q for a policy).
-
-        A nested family takes its inner posterior from `previous` (the parameters of the
-        E-step just run) and removes inner components whose weighted occupancy is below
-        `shrink` times the total weight.
-        """
-        raise NotImplementedError
-
     def partial(self, weights: np.ndarray, values: np.ndarray, name: str, *args):
-        """This part of the data's contribution to the sum `solve` asks for by `name`."""
+        """This part of the data's contribution to the sum `solve` asks for by `name`,
+        from (n, T, K) weights (q, or w q for a policy)."""
         raise NotImplementedError
 
     def solve(self, reduce, values: np.ndarray, previous: dict | None, floor) -> dict:
-        """The M-step from ``reduce(name, *args)``: `partial` summed over all parts."""
+        """Weighted MLE per state from ``reduce(name, *args)``: `partial` summed over all
+        parts (`previous` None: a start from moments)."""
         raise NotImplementedError
 
     def first_partial(self, K: int) -> tuple | None:
-        """(name, *args) of the sum `solve` asks for first, given previous parameters: a
-        shard computes it with its E-step and saves the cluster a round trip."""
+        """(name, *args) of the sum `solve` asks for first, given previous parameters."""
         return None
-
-    def fusable(self) -> bool:
-        """Whether `fused_pass` can run the E-step with the log-density inside it."""
-        return False
-
-    def fused_pass(self, params, values, q_prev, lengths, log_p0, A, index, log_term,
-                   depart_term):
-        """Forward-backward with this family's log-density evaluated inside the pass,
-        tilted by `log_term` (K,) on observed steps and `depart_term` (K,) on steps that
-        leave a state. Returns (q, sums): ``sums.result`` is the kernel's
-        `fabdsl.engine.fb_fused.FusedResult` (log Z, sum q log e, the first steps' and the
-        transition sums); the rest of `sums` is the family's own."""
-        raise NotImplementedError
-
-    def fused_mstep(self, sums, values, previous) -> dict:
-        """The M-step from the sums of the fused pass that made the current posterior."""
-        raise NotImplementedError
-
-    def fused_expected(self, sums, values, params) -> float:
-        """sum q log f at `params`, from the sums of a fused pass."""
-        raise NotImplementedError
 
     def column_sums(self) -> tuple[int, np.ndarray]:
         """(rows, column sums) of the data explained: with `column_spread`, the spread
-        that sets the M-step's scale floor."""
+        that `scale_floor` turns into the M-step's scale floor."""
         raise NotImplementedError
 
     def column_spread(self, mean: np.ndarray) -> np.ndarray:
         raise NotImplementedError
+
+    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
+        """The smallest scale `solve` may return, from the data's standard deviation."""
+        raise NotImplementedError
+
+    def restrict(self, params: dict, keep: np.ndarray) -> dict:
+        """Parameters of the states `keep` (positions)."""
+        return {k: v[keep] for k, v in params.items()}
+
+    # ---- the fused kernel (optional) -----------------------------------------------------
+    def fusable(self) -> bool:
+        """Whether `fused_pass` can run the E-step with the log-density inside it."""
+        return False
+
+    def fused_centres(self, previous, reduce, K: int):
+        """(K, width) centres of the next pass, the same for every part (None if its
+        statistics are not centred): from the sums of the pass `previous` that made the
+        previous posterior, or ``reduce("centres")`` over that posterior."""
+        raise NotImplementedError
+
+    def fused_pass(self, params, values, lengths, log_p0, A, index, log_term, depart_term,
+                   centres):
+        """Forward-backward with the log-density evaluated inside the pass, tilted by
+        `log_term` (K,) on observed steps and `depart_term` (K,) on steps that leave a
+        state: (q, sums). The sums (log Z, sum q log e, the first steps', the transition
+        counts and the M-step's statistics) add up over parts and leave the posterior
+        behind with ``sums.without_posterior()``."""
+        raise NotImplementedError
+
+    def fused_partial(self, sums, name: str, *args):
+        """The sum `solve` asks for by `name`, from a fused pass's sums."""
+        raise NotImplementedError
+
+    def fused_expected(self, sums, values, params) -> float:
+        """sum q log f at `params`, q the fused pass's posterior, from its sums."""
+        raise NotImplementedError
+
+    # ---- an inner latent variable (nested families) -----------------------------------------
+    def estep_log_density(self, params: dict, values: np.ndarray, penalise: bool) -> np.ndarray:
+        """The E-step's term: the log-density with any inner FAB factors folded in."""
+        return self.log_density(params, values)
 
     def bound_log_density(self, params: dict, previous: dict, values: np.ndarray,
                           penalise: bool) -> np.ndarray:
@@ -114,9 +132,13 @@ class Emission:
         """Inner search moves: (label, parameters) candidates, such as component merges."""
         return []
 
-    def restrict(self, params: dict, keep: np.ndarray) -> dict:
-        """Parameters of the states `keep` (positions)."""
-        return {k: v[keep] for k, v in params.items()}
+    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None,
+              penalise: bool = True, shrink: float = 0.0) -> dict:
+        """Weighted MLE per state from (n, T, K) weights, for a family that is not
+        `distributable`; a nested family takes its inner posterior from `previous` and
+        removes inner components whose weighted occupancy is below `shrink` times the
+        total weight."""
+        raise NotImplementedError
 
 
 class Transition(Protocol):
@@ -132,10 +154,17 @@ class Transition(Protocol):
     def matrices(self, params: dict, values: np.ndarray, t0: int, t1: int) -> np.ndarray:
         """(n or 1, t1 - t0 or 1, K, K) transition probabilities into steps t0..t1-1."""
 
+    def indexed(self, params: dict, values: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(M, K, K) matrices and the (n, T) index of each step's matrix (None if M = 1):
+        the compiled and fused kernels' form of `matrices`."""
+
     def new_stats(self, K: int) -> np.ndarray: ...
 
     def accumulate(self, stats: np.ndarray, t0: int, t1: int, xi: np.ndarray) -> None:
         """Add the pairwise posteriors (n, t1 - t0, K, K) of the last `matrices` block."""
+
+    def accumulate_counts(self, stats: np.ndarray, counts: np.ndarray) -> None:
+        """Add the (M, K, K) expected counts by matrix of a compiled pass on `indexed`."""
 
     def mstep(self, stats: np.ndarray, values: np.ndarray) -> dict: ...
 
@@ -165,12 +194,16 @@ class Problem(Protocol):
     values: np.ndarray  # (K_max,) state values
     lengths: np.ndarray  # (n,)
     mask: np.ndarray  # (n, T) steps inside their sequence
+    data: object  # the `fabdsl.io.data.Dataset`: its source, sizes and first sequence
     emissions: list[Emission]
     transition: Transition
     initial: Initial
     discount: float
+    weight_options: object  # the declaration's `fd.Weights` (transform, normalise, tau)
     has_policy: bool
     has_reward: bool
+    reward_source: str  # "recorded", "expression" or "none"
+    reward_kind: str  # what the model declares: "expression", "recorded" or "none"
     reward_depends_on_state: bool
 
     def step_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray | None:

@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .fabps import Engine, FitOptions, PathState, renormalise
-from .fused_engine import make_engine
+from .fabps import Engine, PathState
 from .parallel import Runner
 
 
@@ -24,15 +23,13 @@ class SearchOutcome:
     moves: list = field(default_factory=list)  # accepted moves of the best restart
 
 
-def run_search(problem, options: FitOptions, progress=None,
-               engine: Engine | None = None) -> SearchOutcome:
-    """Best of `options.restarts` seeded FAB paths, each improved by moves.
+def run_search(engine: Engine) -> SearchOutcome:
+    """Best of the engine's `restarts` seeded FAB paths, each improved by moves.
 
     With ``options.jobs`` > 1 the restarts run in parallel when there are several, and
     otherwise the move candidates of each search round do; the outcome is the serial one.
-    `engine` (a `fabdsl.engine.sharded.ShardedEngine`, say) replaces ``Engine(problem)``.
     """
-    engine = engine or make_engine(problem, options, progress)
+    options = engine.opt
     seeds = np.random.SeedSequence(options.seed).spawn(max(1, options.restarts))
     # BLAS threads never pay on K x K matrices, and idle OpenBLAS threads spin: measured,
     # they made L-BFGS M-steps 10 times and the compiled kernel 2 times slower when the
@@ -137,19 +134,13 @@ def state_moves(engine: Engine, state: PathState) -> list[tuple[str, PathState]]
 def inner_moves(engine: Engine, state: PathState) -> list[tuple[str, PathState]]:
     """Candidates the emissions propose inside states (a mixture's component merges and
     deletions), each a copy of `state` with that emission's parameters replaced."""
-    values = engine.p.values[state.states]
-    w = engine.weights(state.states, state.q)
     out = []
-    for i, e in enumerate(engine.p.emissions):
-        if not e.nested:  # only a family with an inner latent has inner moves
-            continue
-        weights = state.q * w[..., None] if e.weighted else state.q
-        for label, new in e.moves(state.params["emissions"][i], values, weights):
-            params = dict(state.params)
-            params["emissions"] = list(state.params["emissions"])
-            params["emissions"][i] = new
-            out.append((label, PathState(state.states, params, state.q, None, -np.inf, False,
-                                         state.n_iter, list(state.history))))
+    for label, i, new in engine.inner_moves(state):
+        params = dict(state.params)
+        params["emissions"] = list(state.params["emissions"])
+        params["emissions"][i] = new
+        out.append((label, PathState(state.states, params, state.q, None, -np.inf, False,
+                                     state.n_iter, list(state.history))))
     return out
 
 
@@ -167,14 +158,15 @@ def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
     cand = engine.restrict(state, keep, engine.merged_posterior(state.q, k1, k2, keep),
                            normalised=True)
     w = engine.weights(cand.states, cand.q)
-    refit = engine.mstep(cand.states, cand.q, w, None, cand.params)
+    refit = engine.mstep(cand.states, cand.q, w, None, cand.params)  # no E-step made cand.q
     cand.params["emissions"] = refit["emissions"]
     return cand
 
 
 def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, int]]:
     """The m state pairs whose emission log-densities differ least where either is used."""
-    logs = state.logs or engine.emission_logs(state.states, state.params)
+    logs = (state.logs if state.logs is not None and engine.kernel != "fused"
+            else engine.emission_logs(state.states, state.params))
     gaps = engine.pair_gaps(state.q, logs)
     scores = sorted((gaps[k1, k2], k1, k2)
                     for k1, k2 in itertools.combinations(range(state.K), 2))
@@ -182,4 +174,4 @@ def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, i
 
 
 __all__ = ["run_search", "run_restart", "improve", "state_moves", "inner_moves",
-           "SearchOutcome", "renormalise"]
+           "SearchOutcome"]

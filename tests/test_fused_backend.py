@@ -1,4 +1,5 @@
-"""The engine with the fused E-step is the engine: step by step and fit by fit."""
+"""The fused kernel is a backend of the one engine: step by step and fit by fit it gives
+the compiled kernel's iteration."""
 
 from pathlib import Path
 
@@ -6,9 +7,8 @@ import numpy as np
 import pytest
 
 import fabdsl as fd
-from fabdsl.engine import fused_engine
+from fabdsl.engine import backend
 from fabdsl.engine.fabps import Engine, FitOptions
-from fabdsl.engine.fused_engine import FusedEngine, make_engine
 from fabdsl.engine.search import run_restart
 from fabdsl.errors import FabdslError
 
@@ -61,20 +61,28 @@ def _same_params(a, b, rtol=1e-9):
 @pytest.mark.parametrize("criterion", ["fic", "ml"])
 def test_one_iteration_equals_the_engine(criterion):
     model, data = _gauss_data()
-    opts = FitOptions(criterion=criterion, max_states=4)
-    plain, fused = Engine(model.bind(data), opts), FusedEngine(model.bind(data), opts)
-    start = plain.start(np.random.default_rng(0))
-    a = plain.iterate(start, 2, tol=0.0)
-    b = fused.iterate(start, 2, tol=0.0)
-    np.testing.assert_allclose(b.q, a.q, rtol=1e-10, atol=1e-12)
+    plain = Engine(model.bind(data), FitOptions(criterion=criterion, max_states=4,
+                                                kernel="compiled"))
+    fused = Engine(model.bind(data), FitOptions(criterion=criterion, max_states=4,
+                                                kernel="fused"))
+    assert (plain.kernel, fused.kernel) == ("compiled", "fused")
+    a = plain.iterate(plain.start(np.random.default_rng(0)), 2, tol=0.0)
+    b = fused.iterate(fused.start(np.random.default_rng(0)), 2, tol=0.0)
+    np.testing.assert_allclose(fused.posterior_array(b.q), plain.posterior_array(a.q),
+                               rtol=1e-10, atol=1e-12)
     assert b.wfic == pytest.approx(a.wfic, rel=1e-12)
     _same_params(a.params, b.params)
-    # the criterion from the pass's sums equals the numpy criterion at the same point
-    w = plain.weights(b.states, b.q)
-    q, stats, H, _ = fused.estep(b.states, b.params, None, w, b.q)
-    new = fused.mstep(b.states, q, w, stats, b.params)
-    from_sums = fused.criterion(b.states, q, w, H, stats, new, None)
-    direct = plain.criterion(b.states, q, w, H, stats, new, plain.estep_logs(b.states, new))
+    # the M-step and the criterion from the pass's sums equal those read from arrays
+    w = fused.weights(b.states, b.q)
+    res = fused.estep(b.states, b.params, fused.estep_logs(b.states, b.params), w, b.q)
+    assert res.passes[0] is not None and res.q.passes is res.passes
+    new = fused.mstep(b.states, res.q, w, res.trans_stats, b.params, res)
+    from_arrays = plain.mstep(b.states, res.q, w, res.trans_stats, b.params)
+    _same_params(new, from_arrays)
+    from_sums = fused.criterion(b.states, res.q, w, res.entropy, res.trans_stats, new,
+                                fused.estep_logs(b.states, new))
+    direct = plain.criterion(b.states, res.q, w, res.entropy, res.trans_stats, new,
+                             plain.estep_logs(b.states, new))
     assert from_sums == pytest.approx(direct, rel=1e-12)
 
 
@@ -88,10 +96,12 @@ def test_fit_equals_the_engine(case):
         model = _categorical_model()
         data = _categorical_data(model)
         K = 3
-    opts = FitOptions(criterion=criterion, max_states=K, restarts=1, seed=2, merge=True)
+    opts = dict(criterion=criterion, max_states=K, restarts=1, seed=2, merge=True)
     seed = np.random.SeedSequence(2).spawn(1)[0]
-    a, moves_a = run_restart(Engine(model.bind(data), opts), 0, seed)
-    b, moves_b = run_restart(FusedEngine(model.bind(data), opts), 0, seed)
+    a, moves_a = run_restart(Engine(model.bind(data), FitOptions(**opts, kernel="compiled")),
+                             0, seed)
+    b, moves_b = run_restart(Engine(model.bind(data), FitOptions(**opts, kernel="fused")),
+                             0, seed)
     assert b.K == a.K
     assert [m["move"] for m in moves_b] == [m["move"] for m in moves_a]
     assert len(b.history) == len(a.history)
@@ -99,19 +109,38 @@ def test_fit_equals_the_engine(case):
     _same_params(a.params, b.params, rtol=1e-8)
 
 
-def test_which_engine_a_fit_gets(monkeypatch):
+def test_which_kernel_a_fit_gets(monkeypatch):
     model, data = _gauss_data(n=4, T=10)
     bound = model.bind(data)
-    assert type(make_engine(bound, FitOptions())) is Engine  # short data: no compile
-    assert type(make_engine(bound, FitOptions(kernel="fused"))) is FusedEngine
-    monkeypatch.setattr(fused_engine, "FUSED_MIN_STEPS", 1)
-    assert type(make_engine(bound, FitOptions())) is FusedEngine
-    assert type(make_engine(bound, FitOptions(kernel="compiled"))) is Engine
+    assert Engine(bound, FitOptions()).kernel == "compiled"  # short data: no compile
+    assert Engine(bound, FitOptions(kernel="fused")).kernel == "fused"
+    assert Engine(bound, FitOptions(kernel="numpy")).kernel == "numpy"
+    monkeypatch.setattr(backend, "FUSED_MIN_STEPS", 1)
+    assert Engine(bound, FitOptions()).kernel == "fused"
+    assert Engine(bound, FitOptions(kernel="compiled")).kernel == "compiled"
     paper = fd.load_model(ROOT / "models" / "paper_synthetic.py")
     pdata = fd.load_data(ROOT / "examples" / "paper_synthetic.npz", paper)
-    assert type(make_engine(paper.bind(pdata), FitOptions())) is Engine  # a policy
+    assert Engine(paper.bind(pdata), FitOptions()).kernel == "compiled"  # a policy
     with pytest.raises(FabdslError, match="one emission"):
         fd.fit(paper, pdata, kernel="fused", restarts=1)
+
+
+@pytest.mark.parametrize("criterion", ["fic", "ml"])
+def test_fused_parts_equal_the_fused_whole(criterion):
+    """The fused kernel on data in parts: every part's pass takes its statistics at the
+    same centres, so that their sums add up to the pass over the whole."""
+    model, data = _gauss_data(seed=11)
+    opts = FitOptions(criterion=criterion, max_states=4, kernel="fused", merge=True,
+                      restarts=1, seed=3)
+    seed = np.random.SeedSequence(3).spawn(1)[0]
+    whole, moves_w = run_restart(Engine(model.bind(data), opts), 0, seed)
+    split = backend.split_backend(model, data, opts, 3)
+    assert split.kernel == "fused" and len(split.parts) == 3
+    parts, moves_p = run_restart(Engine(split.p, opts, backend=split), 0, seed)
+    assert parts.K == whole.K
+    assert [m["move"] for m in moves_p] == [m["move"] for m in moves_w]
+    assert parts.wfic == pytest.approx(whole.wfic, rel=1e-10)
+    _same_params(whole.params, parts.params, rtol=1e-8)
 
 
 def test_fit_with_the_fused_kernel_through_the_api():
