@@ -14,12 +14,15 @@ engine with the state's W_k. Components are slots of a fixed (K, J_max) array; a
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import sympy as sp
 
 from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
+from ..reductions import column_sums
 from .family import CompiledFamily
 
 J_SYMBOL = sp.Symbol("J_k", integer=True, positive=True)
@@ -147,10 +150,37 @@ def _component_params(params: dict) -> dict:
     return {n[len(PREFIX):]: v for n, v in params.items() if n.startswith(PREFIX)}
 
 
+class _Inner:
+    """One parameter set's component log-densities on the emission's rows, and the inner
+    posteriors computed from them (by tilt and active set): what an iteration asks for
+    up to four times (E-step, M-step, criterion, moves) is computed once.
+
+    Arrays are (J, K, N): the component first, so that reductions over it run over whole
+    contiguous (K, N) slices, and each (k, n) row of the data last."""
+
+    def __init__(self, logs: np.ndarray):
+        self.logs = logs  # log f(x_n | theta_kj)
+        self.finite = bool(np.isfinite(logs).all())
+        self.posteriors: dict = {}
+
+
+class _Posterior:
+    """The inner posterior of one tilt and active set: log sum_j (the E-step's term),
+    r_j and sum_j r_j log r_j, each per (k, n)."""
+
+    def __init__(self, lse: np.ndarray, r: np.ndarray, neg_entropy: np.ndarray):
+        self.lse, self.r, self.neg_entropy = lse, r, neg_entropy
+
+
 class MixtureEmission(Emission):
-    """A mixture family on its data column: the engine's nested-emission hooks."""
+    """A mixture family on its data column: the engine's nested-emission hooks.
+
+    The M-step is `solve` on sums of `partial` over the rows, each part computing the
+    inner posterior (component responsibilities) of its own rows from the previous
+    parameters, so the same code fits data in one piece (`mstep`) and in shards."""
 
     nested = True
+    distributable = True
 
     def __init__(self, compiled: CompiledMixture, x: np.ndarray, mask: np.ndarray,
                  weighted: bool):
@@ -162,10 +192,16 @@ class MixtureEmission(Emission):
         self.role = compiled.role
         self.weighted = weighted
         self.observed = mask & ~np.isnan(x).any(axis=-1)
+        self._all = bool(self.observed.all())
         self.x = x[self.observed]
         spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
         self.floor = 1e-3 * np.where(spread > 0, spread, 1.0)
-        self._memo = []
+        # the rows sorted by the first data entry: the initial components' quantiles
+        self._order = np.argsort(self.x[:, 0], kind="stable")
+        self._sorted = self.x[self._order, 0]
+        self._records: list = []  # [(params, values key, _Inner)], newest first
+        self._cumulative = (None, None)  # (weights, their cumulative sums in sorted order)
+        self._component_weights = (None, None, None)  # (weights, source key, (JK, N))
 
     # ---- shapes --------------------------------------------------------------------------
     def n_free(self) -> int:
@@ -174,102 +210,147 @@ class MixtureEmission(Emission):
     def state_dims(self, params: dict, K: int) -> np.ndarray:
         return np.sum(params["active"] > 0, axis=1) - 1.0
 
-    def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
-        return np.swapaxes(arr.reshape(self.J, K, *arr.shape[1:]), 0, 1)
+    def rows(self, weights: np.ndarray) -> np.ndarray:
+        """(N, K) weights of the observed rows of an (n, T, K) array (a view if all are)."""
+        return weights.reshape(-1, weights.shape[-1]) if self._all else weights[self.observed]
 
-    def _component_logs(self, params: dict, values: np.ndarray) -> np.ndarray:
-        """log f(x_n | theta_kj) as (J, N, K) on this emission's observed steps."""
-        return self.compiled.component_logs(self.x, values, params)
-
-    def _log_joint(self, params, values, penalise: bool, active=None) -> np.ndarray:
-        """log c_kj + log f_kj (+ the FAB factor of each component), -inf where inactive.
-
-        An iteration asks for the same parameters' joint up to three times (E-step, M-step,
-        criterion): the last few are kept, keyed by the parameter dict itself."""
-        active = params["active"] > 0 if active is None else active
-        key = (penalise, active.tobytes(), values.tobytes())
-        for ref, k, value in self._memo:
-            if ref is params and k == key:
-                return value
-        value = self._compute_joint(params, values, penalise, active)
-        self._memo = [(params, key, value), *self._memo[:2]]
-        return value
-
-    def _compute_joint(self, params, values, penalise, active) -> np.ndarray:
-        with np.errstate(divide="ignore"):
-            log_c = np.log(params["weights"])
-        extra = log_c
-        if penalise:
-            occ = np.maximum(params["occupancy"], 1e-300)
-            extra = log_c - 0.5 * self.D / occ
-        out = self._component_logs(params, values) + extra.T[:, None, :]
-        return np.where(active.T[:, None, :], out, -np.inf)
-
-    def _scatter(self, values_nk: np.ndarray) -> np.ndarray:
+    def _scatter(self, kn: np.ndarray) -> np.ndarray:
+        """(n, T, K) from per-row values (K, N), zero on steps not observed."""
         n, T = self.observed.shape
-        out = np.zeros((n, T, values_nk.shape[1]))
-        out[self.observed] = values_nk
+        if self._all:
+            return np.ascontiguousarray(kn.T).reshape(n, T, kn.shape[0])
+        out = np.zeros((n, T, kn.shape[0]))
+        out[self.observed] = kn.T
         return out
 
-    # ---- densities -------------------------------------------------------------------------
-    def log_density(self, params, values) -> np.ndarray:
-        return self._scatter(logsumexp(self._log_joint(params, values, False)))
+    # ---- the inner posterior ---------------------------------------------------------------
+    def _record(self, params: dict, values: np.ndarray) -> _Inner:
+        """The component log-densities at `params`, computed once per parameter dict (the
+        last few are kept, keyed by the dict itself: parameters are never changed in place)."""
+        key = values.tobytes()
+        for ref, k, rec in self._records:
+            if ref is params and k == key:
+                return rec
+        J, K = params["weights"].shape[1], len(values)
+        flat = self.comp.log_density(self.x, np.tile(values, J), self.compiled.flat(params))
+        logs = np.ascontiguousarray(flat.T).reshape(J, K, len(self.x))
+        rec = _Inner(logs)
+        self._records = [(params, key, rec), *self._records[:2]]
+        return rec
 
-    def estep_log_density(self, params, values, penalise: bool) -> np.ndarray:
-        return self._scatter(logsumexp(self._log_joint(params, values, penalise)))
+    def _posterior(self, params: dict, values: np.ndarray, penalise: bool,
+                   active: np.ndarray | None = None) -> _Posterior:
+        """r_{n,k,j} propto c_kj f_kj (exp(-D / (2 W_kj-bar)) under FAB) over `active`."""
+        rec = self._record(params, values)
+        active = params["active"] > 0 if active is None else active
+        key = (penalise, active.tobytes())
+        post = rec.posteriors.get(key)
+        if post is None:
+            post = self._tilted(rec, params, penalise, active)
+            rec.posteriors = {key: post, **dict(list(rec.posteriors.items())[:1])}
+        return post
+
+    def _tilted(self, rec: _Inner, params, penalise: bool, active) -> _Posterior:
+        with np.errstate(divide="ignore"):
+            extra = np.log(params["weights"])
+        if penalise:
+            extra = extra - 0.5 * self.D / np.maximum(params["occupancy"], 1e-300)
+        finite = rec.finite and bool(np.isfinite(extra[active]).all())
+        joint = rec.logs + extra.T[:, :, None]
+        joint[~active.T] = -np.inf
+        m = joint.max(axis=0)
+        m = np.where(np.isfinite(m), m, 0.0)
+        joint -= m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.exp(joint)
+            s = e.sum(axis=0)
+            log_s = np.log(s)
+            r = e / np.where(s > 0, s, 1.0)
+            joint -= log_s  # log r
+            if finite:  # r = 0 exactly where log r = -inf: the inactive slots
+                joint[~active.T] = 0.0
+                neg_entropy = np.einsum("jkn,jkn->kn", r, joint)
+            else:
+                neg_entropy = np.where(r > 0, r * joint, 0.0).sum(axis=0)
+        return _Posterior(log_s + m, r, neg_entropy)
 
     def responsibilities(self, params, values, penalise: bool, active=None) -> np.ndarray:
         """(J, N, K) posterior of the component within each state (tilted under FAB)."""
-        lj = self._log_joint(params, values, penalise, active)
-        return np.exp(lj - logsumexp(lj, keepdims=True))
+        return self._posterior(params, values, penalise, active).r.transpose(0, 2, 1)
+
+    # ---- densities -------------------------------------------------------------------------
+    def log_density(self, params, values) -> np.ndarray:
+        return self._scatter(self._posterior(params, values, False).lse)
+
+    def estep_log_density(self, params, values, penalise: bool) -> np.ndarray:
+        return self._scatter(self._posterior(params, values, penalise).lse)
 
     def bound_log_density(self, params, previous, values, penalise: bool) -> np.ndarray:
         """sum_j r_j (log c_kj f_kj - log r_j) at `params`, r from the E-step of `previous`."""
-        active = params["active"] > 0
-        r = self.responsibilities(previous, values, penalise, active)
-        lj = self._log_joint(params, values, False)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            terms = np.where(r > 0, r * (lj - np.log(r)), 0.0)
-        return self._scatter(terms.sum(axis=0))
+        post = self._posterior(previous, values, penalise, params["active"] > 0)
+        rec = self._record(params, values)
+        with np.errstate(divide="ignore"):
+            log_c = np.log(params["weights"])
+        r = post.r
+        if rec.finite and np.isfinite(log_c[params["active"] > 0]).all():
+            # inactive slots have r = 0 exactly; their log c = -inf is not read
+            safe = np.where(np.isfinite(log_c), log_c, 0.0)
+            terms = np.einsum("jkn,jkn->kn", r, rec.logs) + np.einsum("jkn,kj->kn", r, safe)
+        else:
+            with np.errstate(invalid="ignore"):
+                lj = rec.logs + log_c.T[:, :, None]
+                terms = np.where(r > 0, r * lj, 0.0).sum(axis=0)
+        return self._scatter(terms - post.neg_entropy)
 
     def inner_penalty(self, params) -> float:
         active = params["active"] > 0
         occ = np.maximum(params["occupancy"], 1e-300)
         return float(0.5 * self.D * np.sum(np.log(occ)[active]))
 
-    # ---- M-step ------------------------------------------------------------------------------
+    # ---- M-step: sums over the rows, then the solve -------------------------------------------
     def mstep(self, weights, values, previous, penalise: bool = True,
               shrink: float = 0.0) -> dict:
-        wts = weights[self.observed]  # (N, K)
+        return self.solve(LocalSums(self, weights, values), values, previous, self.floor,
+                          penalise=penalise, shrink=shrink)
+
+    def solve(self, reduce, values, previous, floor, penalise: bool = True,
+              shrink: float = 0.0) -> dict:
+        """The M-step from ``reduce(name, *args)``, the sums of `partial` over all parts.
+
+        `previous` (the parameters of the E-step just run) gives the inner posterior; None
+        starts from soft assignments to centres at each state's weighted quantiles.
+        Components whose weighted occupancy is below `shrink` times the total weight, or
+        whose share of their state is below `min_weight`, are removed first."""
         K = len(values)
         if previous is None:
             active = np.ones((K, self.J), dtype=bool)
-            r = self._initial_responsibilities(wts)
+            source = ("start", *self._start(reduce, K), active)
         else:
             active = previous["active"] > 0
-            r = self.responsibilities(previous, values, penalise, active)
-        occ = np.einsum("nk,jnk->kj", wts, r)
+            source = ("params", previous, penalise, active)
+        occ, total = reduce("occupancy", source)
         if shrink > 0:
             within = occ / np.maximum(np.sum(occ * active, axis=1, keepdims=True), 1e-300)
-            small = active & ((occ < shrink * max(wts.sum(), 1e-300))
+            small = active & ((occ < shrink * max(total, 1e-300))
                               | (within < self.min_weight))
             small[np.arange(K), np.argmax(np.where(active, occ, -1), axis=1)] = False
             if small.any():
                 active = active & ~small
-                r = self.responsibilities(previous, values, penalise, active) \
-                    if previous is not None else _renormalise(r * active.T[:, None, :])
-                occ = np.einsum("nk,jnk->kj", wts, r)
+                source = (*source[:-1], active)
+                occ, _ = reduce("occupancy", source)
         occ = np.where(active, occ, 0.0)
-        total = occ.sum(axis=1, keepdims=True)
-        mix = np.where(total > 0, occ / np.where(total > 0, total, 1.0),
+        sums = occ.sum(axis=1, keepdims=True)
+        mix = np.where(sums > 0, occ / np.where(sums > 0, sums, 1.0),
                        active / active.sum(axis=1, keepdims=True))
-        comp_w = (wts[None] * r).transpose(1, 0, 2).reshape(len(wts), self.J * K)
-        rep_values = np.tile(values, self.J)
+
+        def inner(name, *args):
+            return reduce("component", source, name, *args)
+
         if previous is None:
-            prev_flat = self.comp.initial_params(self.x, comp_w, self.floor)
+            prev_flat = self.comp._moment_start(inner("moments"), floor)
         else:
             prev_flat = self.compiled.flat(previous)
-        fitted = self.comp.fit(self.x, comp_w, rep_values, prev_flat, self.floor)
+        fitted = self.comp.solve(inner, np.tile(values, self.J), prev_flat, floor)
         out = {"weights": mix, "active": active.astype(float), "occupancy": occ}
         keep = active.T.reshape(-1)
         for name, arr in fitted.items():
@@ -277,65 +358,180 @@ class MixtureEmission(Emission):
             out[PREFIX + name] = self._unflat(arr, K)
         return out
 
-    def _initial_responsibilities(self, wts: np.ndarray) -> np.ndarray:
-        """Soft assignments to J centres at each state's weighted quantiles of the data."""
-        N, K = wts.shape
+    def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
+        return np.swapaxes(arr.reshape(self.J, K, *arr.shape[1:]), 0, 1)
+
+    def partial(self, weights, values, name: str, *args):
+        """This part's contribution to the sum `solve` (or `moves_from`) asks for.
+
+        ``occupancy`` (source): (W_kj, sum of all weights); ``component`` (source, name,
+        *args): the component family's sum `name` with weights w r_j per pseudo-state
+        j * K + k; ``below`` (thresholds (K, L)): weight and count of rows at or below
+        each threshold (the start's quantiles); ``pair gaps`` (params): each state's
+        component pairs' sum w (r_1 + r_2) |log f_1 - log f_2| and its weight;
+        ``merged`` (params, k, j1, j2, name, *args): the component sum `name` with
+        weights w (r_1 + r_2) of state k. A source is ("params", previous, penalise,
+        active) or ("start", centres, widths, active): where r comes from."""
+        w = self.rows(weights)
+        if name == "occupancy":
+            r = self._inner(values, args[0])
+            return np.einsum("nk,jkn->kj", w, r), float(column_sums(w).sum())
+        if name == "component":
+            source, inner_name, *rest = args
+            comp_w = self._weights_of(weights, w, values, source)
+            return self.comp.partial(inner_name, self.x, comp_w.T, np.tile(values, self.J),
+                                     *rest)
+        if name == "below":
+            return self._below(weights, w, args[0])
+        if name == "pair gaps":
+            return self._pair_sums(w, values, args[0])
+        if name == "merged":
+            params, k, j1, j2, inner_name, *rest = args
+            r = self._posterior(params, values, True).r
+            mass = (w[:, k] * (r[j1, k] + r[j2, k]))[:, None]
+            return self.comp.partial(inner_name, self.x, mass, values[k : k + 1], *rest)
+        raise ValueError(f"mixture M-step: unknown sum {name!r}")
+
+    def _inner(self, values, source) -> np.ndarray:
+        """(J, K, N) responsibilities of this part's rows from a `solve` source."""
+        if source[0] == "params":
+            _, previous, penalise, active = source
+            return self._posterior(previous, values, penalise, active).r
+        _, centres, widths, active = source
+        return self._start_responsibilities(centres, widths, active)
+
+    def _weights_of(self, weights, w, values, source) -> np.ndarray:
+        """(J * K, N) weights w r of each pseudo-state, kept for the solve's next sum."""
+        held, key, value = self._component_weights
+        if held is weights and key is source:
+            return value
+        r = self._inner(values, source)
+        value = (r * w.T[None]).reshape(-1, len(self.x))
+        self._component_weights = (weights, source, value)
+        return value
+
+    # ---- the start: components at weighted quantiles --------------------------------------
+    def _start(self, reduce, K: int) -> tuple[np.ndarray, np.ndarray]:
+        """(centres (K, J), widths (K,)): J centres at each state's weighted quantiles of
+        the first data entry, as order statistics found from sums of the parts.
+
+        A centre is the smallest data value whose cumulative weight reaches its level
+        (the smallest order statistic of that rank where a state has no weight at all);
+        it is found by bisection on the bits of the float, 64 rounds of `below` sums of
+        every state and level at once, and is the data value itself, not an
+        approximation. The range of the data comes the same way."""
+        J = self.J
+        if J == 1:  # one component takes every row
+            return np.zeros((K, 1)), np.ones(K)
+        inf = np.full((K, 1), np.inf)
+        total, count = reduce("below", inf)
+        total, N = total[:, 0], int(count[0, 0])
+        levels = (np.arange(J) + 0.5) / J
+        # per state and target: the J levels, then the data's minimum and maximum
+        by_count = np.zeros((K, J + 2), dtype=bool)
+        by_count[:, J:] = True
+        by_count[total <= 0, :J] = True
+        level = np.broadcast_to(np.concatenate([levels, [0.0, 0.0]]), (K, J + 2))
+        ranks = np.searchsorted(np.linspace(0, 1, max(N, 1)), levels) + 1.0
+        need = np.broadcast_to(np.concatenate([np.minimum(ranks, N), [1.0, N]]), (K, J + 2))
+        lo = np.full((K, J + 2), _ordered(-np.inf))
+        hi = np.full((K, J + 2), _ordered(np.inf))
+        tot = np.where(total > 0, total, 1.0)[:, None]
+        while np.any(hi - lo > 1):
+            mid = lo + (hi - lo) // np.uint64(2)
+            weight, rows = reduce("below", _unordered(mid))
+            reached = np.where(by_count, rows >= need, weight / tot >= level)
+            hi = np.where(reached, mid, hi)
+            lo = np.where(reached, lo, mid)
+        found = _unordered(hi)
+        centres = found[:, :J]
+        span = found[0, J + 1] - found[0, J]
+        widths = np.maximum(np.ptp(centres, axis=1) / J, 1e-3 * (span + 1e-12))
+        return centres, widths
+
+    def _below(self, weights, w, thresholds) -> tuple[np.ndarray, np.ndarray]:
+        """(K, L) weight and number of this part's rows with first entry <= each
+        threshold: cumulative sums in sorted order, kept for the bisection's next round."""
+        held, cum = self._cumulative
+        if held is not weights:
+            cum = np.cumsum(w[self._order], axis=0)
+            self._cumulative = (weights, cum)
+        K, L = thresholds.shape
+        at = np.searchsorted(self._sorted, thresholds, side="right")
+        padded = np.concatenate([np.zeros((1, K)), cum]) if len(cum) else np.zeros((1, K))
+        weight = padded[at, np.arange(K)[:, None]]
+        return weight, at.astype(float)
+
+    def _start_responsibilities(self, centres, widths, active) -> np.ndarray:
+        """(J, K, N) soft assignments of the rows to the start's centres."""
+        K, N = len(centres), len(self.x)
         if self.J == 1:
-            return np.ones((1, N, K))
+            return np.ones((1, K, N))
         z = self.x[:, 0]
-        order = np.argsort(z, kind="stable")
-        zs = z[order]
-        levels = (np.arange(self.J) + 0.5) / self.J
-        r = np.empty((self.J, N, K))
-        for k in range(K):  # K is small: a loop over states, not data points
-            cum = np.cumsum(wts[order, k])
-            cum = cum / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, N)
-            centres = zs[np.minimum(np.searchsorted(cum, levels), N - 1)]
-            width = max(np.ptp(centres) / self.J, 1e-3 * (np.ptp(z) + 1e-12))
-            logit = -0.5 * ((z[:, None] - centres[None]) / width) ** 2
-            r[:, :, k] = np.exp(logit - logsumexp(logit, axis=1, keepdims=True)).T
+        logit = -0.5 * ((z[None, None, :] - centres.T[:, :, None])
+                        / widths[None, :, None]) ** 2
+        r = np.exp(logit - logsumexp(logit, axis=0, keepdims=True))
+        if not active.all():
+            r = _renormalise(r * active.T[:, :, None])
         return r
 
     # ---- moves --------------------------------------------------------------------------------
     def moves(self, params, values, weights) -> list:
         """Per state with two or more components: merge its two closest pairs (their
         responsibilities added, the merged component refitted), and delete its smallest."""
-        wts = weights[self.observed]
+        return self.moves_from(LocalSums(self, weights, values), params, values)
+
+    def moves_from(self, reduce, params, values) -> list:
+        """`moves` from the sums of `partial` over all parts: ``pair gaps`` once, then
+        ``merged`` for each merge's refit."""
         active = params["active"] > 0
-        r = self.responsibilities(params, values, True, active)
-        logs = self._component_logs(params, values)
+        num, den = reduce("pair gaps", params)
         out = []
         for k, v in enumerate(values):
             live = np.flatnonzero(active[k])
             if len(live) < 2:
                 continue
-            pairs = []
-            for a in range(len(live)):
-                for b in range(a + 1, len(live)):
-                    j1, j2 = live[a], live[b]
-                    mass = wts[:, k] * (r[j1, :, k] + r[j2, :, k])
-                    gap = np.sum(mass * np.abs(logs[j1, :, k] - logs[j2, :, k]))
-                    pairs.append((gap / max(mass.sum(), 1e-300), j1, j2))
-            pairs.sort()
+            pairs = sorted((num[k, a, b] / max(den[k, a, b], 1e-300), a, b)
+                           for i, a in enumerate(live) for b in live[i + 1:])
             for _, j1, j2 in pairs[:2]:
                 out.append((f"merge components {j1 + 1}+{j2 + 1} of state {v:g}",
-                            self._merged(params, values, wts, r, k, j1, j2)))
+                            self._merged(reduce, params, values, k, j1, j2)))
             small = live[np.argmin(params["occupancy"][k, live])]
             out.append((f"delete component {small + 1} of state {v:g}",
                         self._deleted(params, k, small)))
         return out
 
-    def _merged(self, params, values, wts, r, k, j1, j2) -> dict:
+    def _pair_sums(self, w, values, params) -> tuple[np.ndarray, np.ndarray]:
+        """(K, J, J) sums over rows of w (r_1 + r_2) |log f_1 - log f_2|, and of w (r_1 + r_2),
+        for each pair of active components (upper triangle)."""
+        active = params["active"] > 0
+        r = self._posterior(params, values, True, active).r
+        logs = self._record(params, values).logs
+        K, J = active.shape
+        num, den = np.zeros((K, J, J)), np.zeros((K, J, J))
+        wT = w.T
+        for j1, j2 in itertools.combinations(range(J), 2):  # components, not data points
+            both = active[:, j1] & active[:, j2]
+            if not both.any():
+                continue
+            mass = wT * (r[j1] + r[j2])
+            num[:, j1, j2] = np.einsum("kn,kn->k", mass, np.abs(logs[j1] - logs[j2]))
+            den[:, j1, j2] = mass.sum(axis=1)
+        return num, den
+
+    def _merged(self, reduce, params, values, k, j1, j2) -> dict:
+        def inner(name, *args):
+            return reduce("merged", params, k, j1, j2, name, *args)
+
         if params["occupancy"][k, j2] > params["occupancy"][k, j1]:
-            j1, j2 = j2, j1
+            j1, j2 = j2, j1  # the larger component keeps its slot and starts the refit
+        prev = {n: v[k, j1][None] for n, v in _component_params(params).items()}
+        fitted = self.comp.solve(inner, values[k : k + 1], prev, self.floor)
         new = {n: v.copy() for n, v in params.items()}
         new["weights"][k, j1] += new["weights"][k, j2]
         new["occupancy"][k, j1] += new["occupancy"][k, j2]
         for key in ("weights", "occupancy", "active"):
             new[key][k, j2] = 0.0
-        w = (wts[:, k] * (r[j1, :, k] + r[j2, :, k]))[:, None]
-        prev = {n: v[k, j1][None] for n, v in _component_params(params).items()}
-        fitted = self.comp.fit(self.x, w, values[k : k + 1], prev, self.floor)
         for name, arr in fitted.items():
             new[PREFIX + name][k, j1] = arr[0]
         return new
@@ -347,6 +543,38 @@ class MixtureEmission(Emission):
             new[key][k, j] = 0.0
         new["weights"][k] /= new["weights"][k].sum()
         return new
+
+    # ---- the data's spread (the scale floor on sharded data) ----------------------------
+    def column_sums(self) -> tuple[int, np.ndarray]:
+        return len(self.x), self.x.sum(axis=0)
+
+    def column_spread(self, mean: np.ndarray) -> np.ndarray:
+        return ((self.x - mean) ** 2).sum(axis=0)
+
+
+class LocalSums:
+    """``reduce(name, *args)`` over data held in one piece: the emission's `partial` on
+    all its rows. Sharded data sum the same `partial` over their parts."""
+
+    def __init__(self, emission, weights: np.ndarray, values: np.ndarray):
+        self.emission, self.weights, self.values = emission, weights, values
+
+    def __call__(self, name: str, *args):
+        return self.emission.partial(self.weights, self.values, name, *args)
+
+
+_SIGN = np.uint64(1 << 63)
+
+
+def _ordered(v) -> np.ndarray:
+    """Float64 as uint64 keys in the floats' order (-inf lowest, +inf highest)."""
+    bits = np.asarray(v, dtype=np.float64).view(np.uint64)
+    return np.where(bits & _SIGN, ~bits, bits | _SIGN)
+
+
+def _unordered(key) -> np.ndarray:
+    key = np.asarray(key, dtype=np.uint64)
+    return np.where(key & _SIGN, key & ~_SIGN, ~key).view(np.float64)
 
 
 def logsumexp(x: np.ndarray, axis: int = 0, keepdims: bool = False) -> np.ndarray:
