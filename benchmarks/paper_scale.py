@@ -6,7 +6,10 @@ criterion wfic: what `fabdsl fit` does by default, timed end to end (after one w
 fit that compiles the numba kernel). Every configuration must select the same K and
 criterion; the table says so.
 
-    python benchmarks/paper_scale.py [--repeats 3]
+    python benchmarks/paper_scale.py [--repeats 3] [--mixture]
+
+With ``--mixture``, the paper's full setting instead: the mixture policy (J <= 5 per
+state) on three simulated data sets (`mixture_fits`).
 """
 
 from __future__ import annotations
@@ -32,6 +35,36 @@ def paper_data():
     return model, data
 
 
+MIXTURE_SEEDS = (1, 2, 3)
+
+
+def mixture_fits(seeds=MIXTURE_SEEDS) -> list[dict]:
+    """The paper's full synthetic setting (section 5.1, Table 3): per seed, 400 x 30 steps
+    simulated from `models/paper_synthetic.py` with that seed (as
+    `examples/reproduce_paper.py` does), fitted with `models/paper_synthetic_mixture.py`
+    (J <= 5 per state) from K = 8, wFIC, one restart, seed = the data's seed.
+
+    Returns one dict per seed: seconds, K, J per state, criterion. A small warm-up fit
+    first compiles the kernel."""
+    import fabdsl as fd
+
+    mixture = fd.load_model(ROOT / "models" / "paper_synthetic_mixture.py")
+    single = fd.load_model(ROOT / "models" / "paper_synthetic.py")
+    truth = ROOT / "examples" / "paper_synthetic.truth.json"
+    fd.fit(mixture, fd.simulate(single, truth, 40, 30, seed=99), restarts=1, max_iter=3)
+    rows = []
+    for seed in seeds:
+        data = fd.load_data(fd.simulate(single, truth, 400, 30, seed=seed), mixture)
+        t0 = time.perf_counter()
+        res = fd.fit(mixture, data, criterion="wfic", restarts=1, seed=seed)
+        seconds = time.perf_counter() - t0
+        J = [row["complexity"]["policy"]["components"]
+             for row in res.parameters()["states"]]
+        rows.append({"seed": seed, "seconds": seconds, "K": res.n_states, "J": J,
+                     "wfic": res.wfic})
+    return rows
+
+
 def time_fits(model, data, kernel: str, restarts: int, jobs: int, repeats: int):
     """(sorted seconds of `repeats` fits, the last fit's result)."""
     import fabdsl as fd
@@ -47,7 +80,16 @@ def time_fits(model, data, kernel: str, restarts: int, jobs: int, repeats: int):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--mixture", action="store_true",
+                    help="the mixture-policy setting, seeds 1-3 (see mixture_fits)")
     args = ap.parse_args()
+    if args.mixture:
+        print("paper_synthetic_mixture, n·T = 12 000, K from 8, J <= 5, wfic, one restart\n")
+        print("| seed | seconds | K | J per state | criterion |\n|---|---|---|---|---|")
+        for r in mixture_fits():
+            print(f"| {r['seed']} | {r['seconds']:.2f} | {r['K']} | {r['J']} | "
+                  f"{r['wfic']:.6f} |")
+        return
 
     model, data = paper_data()
     print("paper_synthetic, n·T = 12 000, K from 8, delete moves, wfic; "

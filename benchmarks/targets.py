@@ -10,6 +10,8 @@
 2. The paper-scale fit in under 2 s: `models/paper_synthetic.py`, n·T = 12 000, K from 8,
    delete moves, wfic, one restart (the paper's "a fit"), median of 3 after a warm-up.
    Three restarts (`fd.fit`'s default) are timed and shown too.
+   The paper's full setting, the mixture policy (`models/paper_synthetic_mixture.py`,
+   J <= 5 per state) on the data of seeds 1-3: under 3 s per fit (the slowest shown).
 3. Time linear in n·T: the slope of log seconds on log n·T, 10^4 to 10^7 steps, of the
    engine `fd.fit` picks at each size (each size in a fresh process), at most 1.1.
 4. Memory bounded: peak resident memory at 10^7 steps, K = 8, under 4 GiB (same series).
@@ -109,6 +111,13 @@ def main() -> None:
     times3, _ = paper_scale.time_fits(model, data, "auto", 3, 1, 1)
     rows.append(("  the same with 3 restarts (fd.fit's default), for reference",
                  f"{times3[0]:.2f} s", None))
+    mixture = paper_scale.mixture_fits()
+    worst = max(r["seconds"] for r in mixture)
+    rows.append(("the paper's mixture setting < 3 s per fit (J <= 5, K from 8, wfic, one "
+                 "restart, 3 seeds)",
+                 "; ".join(f"seed {r['seed']}: {r['seconds']:.2f} s, K = {r['K']}, J = "
+                           f"{tuple(r['J'])}, wfic {r['wfic']:.2f}" for r in mixture),
+                 worst < 3.0))
     _, two = paper_scale.time_fits(model, data, "auto", 1, 2, 1)
     rows.append(("jobs=2 gives the serial fit bit for bit", "criterion, history, q, "
                  "parameters compared", same_fit(one, two)))

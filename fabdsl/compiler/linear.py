@@ -19,6 +19,7 @@ import sympy as sp
 from ..engine.problem import Emission
 from ..errors import FabdslError, ModelError
 from ..language.structured import LinearGaussian
+from .mixture import LocalSums
 from .symbolic import broadcast, lambdify
 
 S_SYMBOL = sp.Symbol("S_k", integer=True, nonnegative=True)
@@ -161,7 +162,12 @@ class CompiledLinearGaussian:
 
 
 class LinearEmission(Emission):
-    """The linear-Gaussian family on its data column and the step features."""
+    """The linear-Gaussian family on its data column and the step features.
+
+    Its M-step is `solve` on the weighted least-squares sums of `partial` over the rows,
+    so the same code fits data in one piece (`mstep`) and data in shards."""
+
+    distributable = True
 
     def __init__(self, compiled: CompiledLinearGaussian, x, mask, weighted, phi):
         self.compiled = compiled
@@ -193,29 +199,50 @@ class LinearEmission(Emission):
                               - 0.5 * LOG_2PI)
         return out
 
+    def rows(self, weights: np.ndarray) -> np.ndarray:
+        """(N, K) weights of the observed rows of an (n, T, K) array."""
+        return weights[self.observed]
+
     def mstep(self, weights, values, previous, penalise: bool = True,
               shrink: float = 0.0) -> dict:
-        w = weights[self.observed]  # (N, K)
-        K = w.shape[1]
+        return self.solve(LocalSums(self, weights, values), values, previous, self.floor,
+                          penalise=penalise)
+
+    def partial(self, weights, values, name: str, *args):
+        """This part's weighted least-squares sums: ``statistics`` is (G, b, yy, W), per
+        state the Gram matrix of [1, phi], its product with y, sum w y^2 and sum w."""
+        if name != "statistics":
+            raise ValueError(f"linear-Gaussian M-step: unknown sum {name!r}")
+        w = self.rows(weights)  # (N, K)
         G = np.einsum("nk,ni,nj->kij", w, self.Z, self.Z)
         b = np.einsum("nk,ni->ki", w, self.Z * self.y[:, None])
-        yy = w.T @ self.y**2
-        W = w.sum(axis=0)
-        stats = (G, b, yy, W)
+        return G, b, w.T @ self.y**2, w.sum(axis=0)
+
+    def first_partial(self, K: int) -> tuple | None:
+        return ("statistics",)
+
+    def solve(self, reduce, values, previous, floor, penalise: bool = True,
+              shrink: float = 0.0) -> dict:
+        """Per state the best feature subset (under FAB) and its weighted least squares,
+        from the sums ``reduce("statistics")`` over all parts of the data."""
+        stats = tuple(reduce("statistics"))
+        floor = float(np.max(floor))
+        W = stats[3]
+        K = len(W)
         P = self.compiled.P
         if not penalise or self.compiled.search == "none":
             chosen = np.ones((K, P), dtype=bool)
         elif self.subsets is not None:
-            chosen = self._best_exhaustive(stats)
+            chosen = self._best_exhaustive(stats, floor)
         else:
             start = (previous["selected"] > 0 if previous is not None
                      else np.zeros((K, P), dtype=bool))
-            chosen = self._best_greedy(stats, start)
+            chosen = self._best_greedy(stats, start, floor)
         coef = np.zeros((K, P))
         intercept = np.zeros((K, 1))
         scale = np.ones((K, 1))
         for k in range(K):  # K solves of at most (P + 1) x (P + 1)
-            beta, sd, _ = self._fit(stats, k, chosen[k])
+            beta, sd, _ = self._fit(stats, k, chosen[k], floor)
             cols = np.flatnonzero(chosen[k])
             coef[k, cols] = beta[self.offset:]
             if self.offset:
@@ -229,8 +256,14 @@ class LinearEmission(Emission):
         return {"coef": coef, "intercept": intercept, "scale": scale,
                 "selected": chosen.astype(float)}
 
+    def column_sums(self) -> tuple[int, np.ndarray]:
+        return len(self.y), self.y[:, None].sum(axis=0)
+
+    def column_spread(self, mean: np.ndarray) -> np.ndarray:
+        return ((self.y[:, None] - mean) ** 2).sum(axis=0)
+
     # ---- subset search -------------------------------------------------------------------
-    def _fit(self, stats, k: int, subset: np.ndarray):
+    def _fit(self, stats, k: int, subset: np.ndarray, floor: float):
         """(coefficients on [intercept, subset], sd, score) for state k."""
         G, b, yy, W = stats
         idx = np.concatenate([[0] if self.offset else [],
@@ -246,29 +279,29 @@ class LinearEmission(Emission):
             rss = max(yy[k] - beta @ bs, 0.0)
         else:
             beta, rss = np.zeros(0), yy[k]
-        var = max(rss / W[k], self.floor**2)
+        var = max(rss / W[k], floor**2)
         loglik = -0.5 * W[k] * (LOG_2PI + np.log(var)) - 0.5 * rss / var
         return beta, float(np.sqrt(var)), float(loglik - 0.5 * D * np.log(max(W[k], 1e-300)))
 
-    def _best_exhaustive(self, stats) -> np.ndarray:
+    def _best_exhaustive(self, stats, floor: float) -> np.ndarray:
         K = stats[0].shape[0]
         out = np.zeros((K, self.compiled.P), dtype=bool)
         for k in range(K):
-            scores = [self._fit(stats, k, s)[2] for s in self.subsets]
+            scores = [self._fit(stats, k, s, floor)[2] for s in self.subsets]
             out[k] = self.subsets[int(np.argmax(scores))]
         return out
 
-    def _best_greedy(self, stats, start: np.ndarray) -> np.ndarray:
+    def _best_greedy(self, stats, start: np.ndarray, floor: float) -> np.ndarray:
         """Stepwise: toggle the single feature that raises the score most, until none does."""
         out = start.copy()
         for k in range(out.shape[0]):
-            current = self._fit(stats, k, out[k])[2]
+            current = self._fit(stats, k, out[k], floor)[2]
             while True:
                 trials = []
                 for i in range(self.compiled.P):
                     s = out[k].copy()
                     s[i] = ~s[i]
-                    trials.append((self._fit(stats, k, s)[2], i))
+                    trials.append((self._fit(stats, k, s, floor)[2], i))
                 score, i = max(trials)
                 if not score > current + 1e-12 * abs(current):
                     break
