@@ -262,16 +262,16 @@ class MixtureEmission(Emission):
         m = np.where(np.isfinite(m), m, 0.0)
         joint -= m
         with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.exp(joint)
-            s = e.sum(axis=0)
+            r = np.exp(joint)
+            s = r.sum(axis=0)
             log_s = np.log(s)
-            r = e / np.where(s > 0, s, 1.0)
-            joint -= log_s  # log r
-            if finite:  # r = 0 exactly where log r = -inf: the inactive slots
+            r /= np.where(s > 0, s, 1.0)
+            # sum_j r_j log r_j = sum_j r_j (joint_j - m) - log s, as sum_j r_j = 1
+            if finite:  # r = 0 exactly where the joint is -inf: the inactive slots
                 joint[~active.T] = 0.0
-                neg_entropy = np.einsum("jkn,jkn->kn", r, joint)
+                neg_entropy = np.einsum("jkn,jkn->kn", r, joint) - log_s
             else:
-                neg_entropy = np.where(r > 0, r * joint, 0.0).sum(axis=0)
+                neg_entropy = np.where(r > 0, r * (joint - log_s), 0.0).sum(axis=0)
         return _Posterior(log_s + m, r, neg_entropy)
 
     def responsibilities(self, params, values, penalise: bool, active=None) -> np.ndarray:
@@ -373,9 +373,10 @@ class MixtureEmission(Emission):
         weights w (r_1 + r_2) of state k. A source is ("params", previous, penalise,
         active) or ("start", centres, widths, active): where r comes from."""
         w = self.rows(weights)
-        if name == "occupancy":
-            r = self._inner(values, args[0])
-            return np.einsum("nk,jkn->kj", w, r), float(column_sums(w).sum())
+        if name == "occupancy":  # from the pseudo-states' weights the refit reads next
+            comp_w = self._weights_of(weights, w, values, args[0])
+            occ = (comp_w @ np.ones(len(self.x))).reshape(self.J, -1).T
+            return occ, float(column_sums(w).sum())
         if name == "component":
             source, inner_name, *rest = args
             comp_w = self._weights_of(weights, w, values, source)
