@@ -16,6 +16,9 @@
    engine `fd.fit` picks at each size (each size in a fresh process), at most 1.1.
 4. Memory bounded: peak resident memory at 10^7 steps, K = 8, under 4 GiB (same series).
 5. ``jobs=2`` gives the serial paper-scale fit bit for bit.
+6. The paper's POMDP (an observation and a policy) costs at most 1.5 times the Gaussian
+   HMM per iteration on one sequence of 10^6 steps, K = 8 (`policy_vs_hmm`).
+7. The paper's mixture setting (J <= 5) in under 3 s per fit, on 3 seeds.
 
 The Dask target (a fit on a LocalCluster equals the local fit to 1e-10) is a test:
 ``tests/test_sharded.py`` in ``make test``; ``benchmarks/dask_shards.py`` times it.
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +70,35 @@ def iteration_ratio(n: int, T: int, repeats: int) -> dict:
             "agree": agree}
 
 
+def policy_vs_hmm(T: int, repeats: int) -> dict:
+    """One iteration of the paper's POMDP (`models/paper_synthetic.py`: an observation,
+    a policy, reward weights refreshed from the posterior, nearest-rank transitions)
+    against the Gaussian HMM (`vs_hmmlearn.gaussian_model`) on the same observations, one
+    sequence of T steps, K = 8 (no shrinkage), the engine `fd.fit` picks for each;
+    alternating, fastest of `repeats`."""
+    import fabdsl as fd
+    from fabdsl.engine.fabps import Engine, FitOptions
+
+    root = HERE.parent
+    paper = fd.load_model(root / "models" / "paper_synthetic.py")
+    gauss = vb.gaussian_model()  # models/gaussian_hmm.py's declaration with K = 8
+    arrays = fd.simulate(paper, root / "examples" / "paper_synthetic.truth.json", 1, T, seed=1)
+    runs = []
+    for model, arr in ((paper, arrays), (gauss, {"observations": arrays["observations"]})):
+        engine = Engine(model.bind(fd.load_data(arr, model)),
+                        FitOptions(criterion="wfic", max_states=8, shrink_threshold=0.0))
+        state = engine.iterate(engine.start(np.random.default_rng(0)), 1, tol=0.0)  # warm
+        runs.append((engine, state, []))
+    for _ in range(repeats):
+        for engine, state, times in runs:
+            t0 = time.perf_counter()
+            engine.iterate(state, 1, tol=0.0)
+            times.append(time.perf_counter() - t0)
+    (pe, _, pt), (ge, _, gt) = runs
+    return {"paper": min(pt), "hmm": min(gt), "ratio": min(pt) / min(gt),
+            "kernels": (pe.kernel, ge.kernel)}
+
+
 def same_fit(a, b) -> bool:
     """Bit for bit: criterion, history, posterior and every emission parameter."""
     if a.wfic != b.wfic or [h.get("wfic") for h in a.history] != \
@@ -101,6 +134,12 @@ def main() -> None:
                      f"{args.repeats}): {r['ratio']:.3f} (medians: {r['median_ratio']:.3f})"
                      + ("" if r["agree"] else "; log-likelihoods DISAGREE"),
                      r["ratio"] <= 1 / 3 and r["agree"]))
+
+    r = policy_vs_hmm(1_000_000, args.repeats)
+    rows.append(("paper_synthetic iteration <= 1.5 x the Gaussian HMM's, 1 x 10^6, K = 8",
+                 f"{r['paper']:.3f} s vs {r['hmm']:.3f} s ({r['kernels'][0]} vs "
+                 f"{r['kernels'][1]} kernel, fastest of {args.repeats}): {r['ratio']:.2f}",
+                 r["ratio"] <= 1.5))
 
     model, data = paper_scale.paper_data()
     times, one = paper_scale.time_fits(model, data, "auto", 1, 1, 3)

@@ -11,7 +11,7 @@ import pytest
 from test_linear_policy import linear_model, simulated
 from test_mixture import mixture_model, one_gaussian_data, random_mixture_params
 
-from fabdsl.engine.sharded import tree_sum
+from fabdsl.engine.backend import tree_sum
 from fabdsl.io.data import dataset_from_arrays
 
 SPLITS = [(0, 11, 30), (0, 4, 17, 30)]  # two and three parts of 30 sequences

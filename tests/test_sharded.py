@@ -27,6 +27,8 @@ GAUSS = ROOT / "models" / "gaussian_hmm.py"
 HELI = ROOT / "models" / "helicopter.py"
 STUDENT = ROOT / "examples" / "custom_family.py"  # a numerical M-step (L-BFGS)
 DISCRETE = TESTS / "models" / "discrete_actions.py"
+MIXTURE = ROOT / "models" / "paper_synthetic_mixture.py"
+LINEAR = TESTS / "models" / "linear_policy.py"
 
 
 def _simulated(model, truth, n, T, seed, lengths=True):
@@ -225,6 +227,54 @@ def test_dask_fit_with_the_fused_kernel_equals_local_fit(client, tmp_path):
     _assert_same_params(remote.params, local.params, 1e-8)
 
 
+def _linear_arrays(seed, n=24, T=20):
+    from test_linear_policy import simulated
+
+    arrays = simulated(seed, n, T)
+    del arrays["states"]
+    return arrays
+
+
+@pytest.mark.parametrize("case", ["mixture", "linear"])
+def test_nested_families_on_parts_equal_the_whole(case):
+    """Mixture and linear-Gaussian policies on data in three parts: inner posteriors,
+    component refits, inner shrinkage and moves (mixture) from summed sums."""
+    if case == "mixture":
+        model = fd.load_model(MIXTURE)  # on the paper's data: one component suffices
+        arrays = _simulated(fd.load_model(PAPER), ROOT / "examples" / "paper_synthetic.truth.json",
+                            30, 20, seed=6)
+    else:
+        model = fd.load_model(LINEAR)
+        arrays = _linear_arrays(3)
+    data = fd.load_data(arrays, model)
+    opts = FitOptions(criterion="wfic", max_states=3, restarts=1, seed=1, max_iter=60)
+    seed = np.random.SeedSequence(opts.seed).spawn(1)[0]
+    local, local_moves = run_restart(Engine(model.bind(data), opts), 0, seed)
+    state, moves = run_restart(_in_process(model, data, opts), 0, seed)
+    assert state.K == local.K
+    assert [m["move"] for m in moves] == [m["move"] for m in local_moves]
+    assert state.wfic == pytest.approx(local.wfic, rel=1e-10)
+    _assert_same_params(state.params, local.params, 1e-8)
+
+
+@pytest.mark.parametrize("case", ["mixture", "linear"])
+def test_dask_nested_families_equal_local_fit(client, tmp_path, case):
+    if case == "mixture":
+        path = MIXTURE
+        arrays = _simulated(fd.load_model(PAPER), ROOT / "examples" / "paper_synthetic.truth.json",
+                            24, 20, seed=7)
+    else:
+        path = LINEAR
+        arrays = _linear_arrays(4)
+    paths = [str(p) for p in _write_shards(arrays, tmp_path, 2)]
+    kwargs = dict(criterion="wfic", max_states=3, restarts=1, seed=3, max_iter=25)
+    local = fd.fit(path, arrays, **kwargs)
+    remote = fd.fit(path, paths, dask=client, **kwargs)
+    assert remote.n_states == local.n_states
+    assert remote.wfic == pytest.approx(local.wfic, rel=1e-10)
+    _assert_same_params(remote.params, local.params, 1e-8)
+
+
 def test_dask_numerical_mstep_sums_objective_over_shards(client, tmp_path):
     path, truth, n, T, criterion, K = CASES["student-wfic"]
     model = fd.load_model(path)
@@ -251,10 +301,6 @@ def test_dask_errors_name_what_is_wrong(client, tmp_path):
     with pytest.raises(FabdslError, match="kernel 'fused' is not available for this model"):
         fd.fit(PAPER, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
                kernel="fused", restarts=1)
-    mixture = ROOT / "models" / "paper_synthetic_mixture.py"
-    with pytest.raises(FabdslError, match="cannot be fitted on sharded data"):
-        fd.fit(mixture, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
-               restarts=1)
 
 
 def test_cli_fit_on_dask(client, tmp_path, capsys):

@@ -97,8 +97,9 @@ class FamilyEmission(Emission):
     def partial(self, weights, values, name: str, *args):
         return self.fam.partial(name, self.x, self.rows(weights), values, *args)
 
-    def solve(self, reduce, values, previous, floor) -> dict:
-        return self.fam.solve(reduce, values, previous, floor)
+    def solve(self, reduce, values, previous, floor, penalise: bool = True,
+              shrink: float = 0.0) -> dict:
+        return self.fam.solve(reduce, values, previous, floor)  # no inner complexity
 
     def first_partial(self, K: int) -> tuple | None:
         mstep = self.fam.mstep

@@ -256,6 +256,9 @@ class LinearEmission(Emission):
         return {"coef": coef, "intercept": intercept, "scale": scale,
                 "selected": chosen.astype(float)}
 
+    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
+        return 1e-3 * np.where(spread > 0, spread, 1.0)
+
     def column_sums(self) -> tuple[int, np.ndarray]:
         return len(self.y), self.y[:, None].sum(axis=0)
 

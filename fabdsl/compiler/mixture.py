@@ -546,6 +546,9 @@ class MixtureEmission(Emission):
         return new
 
     # ---- the data's spread (the scale floor on sharded data) ----------------------------
+    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
+        return 1e-3 * np.where(spread > 0, spread, 1.0)
+
     def column_sums(self) -> tuple[int, np.ndarray]:
         return len(self.x), self.x.sum(axis=0)
 

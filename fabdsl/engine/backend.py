@@ -70,12 +70,12 @@ def choose_kernel(problem, kernel: str, n_steps: int) -> str:
 
 def check_capabilities(problem, n_parts: int) -> None:
     """Refuse, with the reason, a model the backend cannot fit on `n_parts` parts."""
-    if n_parts > 1:
-        refused = [e.role for e in problem.emissions if not e.distributable]
-        if refused:
-            raise ValueError(
-                f"the {' and '.join(refused)} family cannot be fitted on sharded data: its "
-                f"M-step is not a sum over the data's parts (Emission.partial / solve)")
+    refused = [e.role for e in problem.emissions if not e.distributable]
+    if refused:
+        where = "on sharded data" if n_parts > 1 else "by this engine"
+        raise ValueError(
+            f"the {' and '.join(refused)} family cannot be fitted {where}: its M-step is "
+            f"not a sum over the data's parts (Emission.partial / solve)")
 
 
 # ---- handles and results ----------------------------------------------------------------------
@@ -235,8 +235,7 @@ class Backend:
                              f"must record rewards, or none")
         self.facts = facts
         self.n_steps = sum(f["n_steps"] for f in facts)
-        self.floors = [self._floor(i) if e.distributable else None
-                       for i, e in enumerate(template.emissions)]
+        self.floors = [self._floor(i) for i in range(len(template.emissions))]
         self._groups: dict[int, list] = {}
         self._unit = None
 
@@ -321,19 +320,6 @@ class Backend:
             ahead = estep.ahead[i] if estep.ahead else None
             fused = estep.passes[i] if estep.passes else None
         return Reducer(self, i, q, w, values, ahead, fused)
-
-    def local_mstep(self, i: int, q: Posterior, w: Weights, values, previous,
-                    penalise: bool, shrink: float) -> dict:
-        """Emission i's M-step on data in one part, for a family that is not a sum over
-        parts (`check_capabilities` refuses such a family on several)."""
-        return self.parts.call_one(0, "local_mstep", q.parts[0], w.parts[0], i, values,
-                                   previous, penalise, shrink)
-
-    def inner_moves(self, i: int, q: Posterior, w: Weights, values, params) -> list:
-        if len(self.parts) > 1:  # the families with inner moves are refused on shards
-            return []
-        return self.parts.call_one(0, "inner_moves", q.parts[0], w.parts[0], i, values,
-                                   params)
 
     def dot(self, q: Posterior, logs: Logs, w: Weights) -> float:
         """sum q log p* over the emissions whose log-densities `logs` holds."""

@@ -228,11 +228,9 @@ class Engine:
                        estep: EStep | None = None) -> dict:
         """Emission i's M-step: weights q, or w q for a policy."""
         e = self.p.emissions[i]
-        if e.distributable:
-            return e.solve(self.data.reducer(i, q, w, values, estep), values, previous,
-                           self.data.floors[i])
         shrink = self.opt.shrink_threshold if self.penalised else 0.0  # inner components
-        return self.data.local_mstep(i, q, w, values, previous, self.penalised, shrink)
+        return e.solve(self.data.reducer(i, q, w, values, estep), values, previous,
+                       self.data.floors[i], penalise=self.penalised, shrink=shrink)
 
     def occupancy(self, q: Posterior) -> np.ndarray:
         """(K,) expected steps in each state."""
@@ -373,8 +371,8 @@ class Engine:
         w = self.weights(state.states, state.q)
         return [(label, i, new)
                 for i, e in enumerate(self.p.emissions) if e.nested
-                for label, new in self.data.inner_moves(i, state.q, w, values,
-                                                        state.params["emissions"][i])]
+                for label, new in e.moves_from(self.data.reducer(i, state.q, w, values),
+                                               state.params["emissions"][i], values)]
 
     def posterior(self, q: np.ndarray) -> Posterior:
         """A posterior given as one (n, T, K) array (rows renormalised), for data in one

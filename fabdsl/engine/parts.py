@@ -281,20 +281,6 @@ class DataPart:
         q = _q(q)
         return e.partial(q * w[..., None] if e.weighted else q, values, name, *args)
 
-    def local_mstep(self, q, w, i: int, values, previous, penalise: bool, shrink: float):
-        """Emission i's M-step on this part alone, for a family whose M-step is not a sum
-        over parts (the engine allows it only for data in one part)."""
-        e = self.p.emissions[i]
-        q = _q(q)
-        return e.mstep(q * w[..., None] if e.weighted else q, values, previous, penalise,
-                       shrink)
-
-    def inner_moves(self, q, w, i: int, values, params) -> list:
-        """Emission i's candidate moves inside states (a mixture's component merges)."""
-        e = self.p.emissions[i]
-        q = _q(q)
-        return e.moves(params, values, q * w[..., None] if e.weighted else q)
-
     # ---- posteriors in restriction, moves and starts -------------------------------------
     def _sums(self, q) -> dict:
         return {"occupancy": column_sums(q), "first": q[:, 0].sum(axis=0)}

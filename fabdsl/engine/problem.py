@@ -18,19 +18,20 @@ class Emission:
 
     Every family (hooks the engine always calls):
       `n_free` / `state_dims` (the D of its penalty), `log_density`, `restrict`, and the
-      M-step as `solve` on sums: ``solve(reduce, values, previous, floor)`` asks
+      M-step as `solve` on sums: ``solve(reduce, values, previous, floor, ...)`` asks
       ``reduce(name, *args)`` for the sum over all parts of the data of
       ``partial(weights, values, name, *args)``, so the same code fits data in one piece,
       in shards, or from a fused pass's sums. `first_partial` names the sum `solve` asks
       for first (a remote part takes it with its E-step); `column_sums`,
-      `column_spread` and `scale_floor` give the floor of its scales.
+      `column_spread` and `scale_floor` give the floor of its scales. A family whose
+      M-step is not such a sum (``distributable`` False) is refused, with the reason.
     A family the fused kernel can run (optional): `fusable`, `fused_centres`,
       `fused_pass`, `fused_partial`, `fused_expected`.
     A family with a latent variable inside each state (a mixture's component, spec §4b)
       sets ``nested = True``: the engine then tilts, bounds and penalises that inner
       latent through `estep_log_density`, `bound_log_density` and `inner_penalty`, and
-      asks it for `moves`. While its M-step is not a sum over parts (``distributable``
-      False) the engine fits it with `mstep` on data in one part.
+      asks it for its inner moves from sums (`moves_from`), through the same reducer; its
+      `solve` takes `penalise` and `shrink` for the inner components.
     """
 
     role: str
@@ -61,9 +62,13 @@ class Emission:
         from (n, T, K) weights (q, or w q for a policy)."""
         raise NotImplementedError
 
-    def solve(self, reduce, values: np.ndarray, previous: dict | None, floor) -> dict:
+    def solve(self, reduce, values: np.ndarray, previous: dict | None, floor,
+              penalise: bool = True, shrink: float = 0.0) -> dict:
         """Weighted MLE per state from ``reduce(name, *args)``: `partial` summed over all
-        parts (`previous` None: a start from moments)."""
+        parts (`previous` None: a start from moments). A nested family takes its inner
+        posterior from `previous` (the parameters of the E-step just run), tilts it under
+        `penalise`, and removes inner components whose weighted occupancy is below
+        `shrink` times the total weight."""
         raise NotImplementedError
 
     def first_partial(self, K: int) -> tuple | None:
@@ -128,17 +133,10 @@ class Emission:
         """Penalties of inner parameters, at the inner occupancies stored in `params`."""
         return 0.0
 
-    def moves(self, params: dict, values: np.ndarray, weights: np.ndarray) -> list:
-        """Inner search moves: (label, parameters) candidates, such as component merges."""
+    def moves_from(self, reduce, params: dict, values: np.ndarray) -> list:
+        """Inner search moves, (label, parameters) candidates such as component merges,
+        from the sums ``reduce(name, *args)`` over the data's parts."""
         return []
-
-    def mstep(self, weights: np.ndarray, values: np.ndarray, previous: dict | None,
-              penalise: bool = True, shrink: float = 0.0) -> dict:
-        """Weighted MLE per state from (n, T, K) weights, for a family that is not
-        `distributable`; a nested family takes its inner posterior from `previous` and
-        removes inner components whose weighted occupancy is below `shrink` times the
-        total weight."""
-        raise NotImplementedError
 
 
 class Transition(Protocol):
