@@ -9,20 +9,17 @@ For each path, the median over repeats of the seconds per E-step and per EM iter
   ``fit`` loop, timed per iteration;
 - fabdsl numpy FB: numpy emission matrix + fabdsl.engine.forward_backward + numpy statistics;
 - fabdsl numba indexed: numpy emission matrix + fb_compiled.forward_backward_indexed;
-- fabdsl numba fused: fb_compiled.gaussian_em_stats (emissions and statistics in the kernel);
 - fabdsl engine: what `fd.fit` runs, on the declaration of `models/gaussian_hmm.py` with
   K = 8 (criterion ml): `Engine.estep` for the E-step, and one `Engine.iterate` (E-step,
   the compiled families' M-steps and the exact criterion) for the iteration, with the
   compiled forward-backward kernel and the numpy emissions the compiler generated.
-  The fused path is a hand-written kernel for this one family; the engine path is what
-  a user's model gets.
 - fabdsl generated fused: the same declaration, with the fused kernel numba compiles from
   the family's sympy expressions (fabdsl.compiler.fused, engine.fb_fused): one pass that
   evaluates the generated log-density and reduces the posteriors to the closed-form
   M-step's statistics (centred at the current means) for the E-step; for the iteration,
   that plus the family's own M-step on those sums (``CompiledFamily.solve``) and the
-  bound transition's and initial distribution's M-steps. Generation and compilation are
-  done before timing (no disk cache: printed separately).
+  bound transition's and initial distribution's M-steps. Generation and compilation (or
+  loading them from the kernel cache) are done before timing, and printed separately.
 - fabdsl engine (fused): `FusedEngine`, what `fd.fit` runs on this model from 2^18 steps
   (or with ``kernel="fused"``): the generated fused pass as the E-step inside
   `Engine.iterate`, the M-step from its sums and the exact criterion from them (the
@@ -139,14 +136,6 @@ def indexed_estep(x, lengths, params):
     return log_z.sum(), (first, counts[0], g0, g1, g2)
 
 
-def fused_estep(x, lengths, params):
-    from fabdsl.engine.fb_compiled import gaussian_em_stats
-
-    ll, g0, g1, g2, counts, first = gaussian_em_stats(
-        x, lengths, np.log(params["p0"]), params["A"], params["means"], params["sds"])
-    return ll, (first, counts, g0, g1, g2)
-
-
 class HmmlearnPath:
     """hmmlearn's E-step and M-step on the concatenated data, reset to `params` first."""
 
@@ -197,14 +186,12 @@ def measure(estep: Callable, mstep_fn: Callable, params: dict, repeats: int,
 
 
 def warm_up() -> float:
-    """Compile (or load from numba's cache) both kernels; seconds taken."""
+    """Compile (or load from numba's cache) the indexed kernel; seconds taken."""
     t0 = time.perf_counter()
     x = simulate(3, 20, seed=1)
     lengths = np.array([20, 5, 1])
-    fused_estep(x, lengths, preset())
     indexed_estep(x, lengths, preset())
-    fused_estep(x[:1], lengths[:1], preset())  # the one-chunk (serial) entry points
-    indexed_estep(x[:1], lengths[:1], preset())
+    indexed_estep(x[:1], lengths[:1], preset())  # the one-chunk (serial) entry points
     return time.perf_counter() - t0
 
 
@@ -217,8 +204,7 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
         path = HmmlearnPath(impl, x, lengths)
         r = measure(path.estep, path.mstep, params, repeats, budget)
         rows.append({"path": f"hmmlearn {impl}", **r})
-    ours = [("fabdsl numpy FB", numpy_estep), ("fabdsl numba indexed", indexed_estep),
-            ("fabdsl numba fused", fused_estep)]
+    ours = [("fabdsl numpy FB", numpy_estep), ("fabdsl numba indexed", indexed_estep)]
     for name, fn in ours:
         r = measure(lambda p, fn=fn: fn(x, lengths, p), lambda s: mstep(*s), params,
                     repeats, budget)
@@ -302,9 +288,9 @@ def engine_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
             "ll": last["ll"], "params": last["params"]}
 
 
-def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
-                  budget: float) -> dict:
-    """The fused kernel generated from the Gaussian HMM declaration, from the preset."""
+def generated_pass(x: np.ndarray, lengths: np.ndarray, params: dict) -> tuple:
+    """(estep, mstep, start): the fused kernel generated from the Gaussian HMM
+    declaration, its M-step from the pass's sums, and the preset as the start."""
     import fabdsl as fd
     from fabdsl.compiler import fused
 
@@ -335,6 +321,13 @@ def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int
         return {"p0": init["probs"], "A": trans["probs"][0], "means": em["loc"][:, 0],
                 "sds": em["scale"][:, 0]}
 
+    return estep, mstep_fn, start
+
+
+def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int,
+                  budget: float) -> dict:
+    """The generated fused pass and its M-step, timed from the preset."""
+    estep, mstep_fn, start = generated_pass(x, lengths, params)
     t0 = time.perf_counter()
     mstep_fn(estep(start)[1])  # generation, and numba compiling this case's mode
     print(f"fabdsl generated fused, {x.shape[0]} x {x.shape[1]}: code generation and "
@@ -391,20 +384,20 @@ def _reset_peak() -> bool:
 
 
 def memory_child(steps: int) -> None:
-    warm_up()
     x = simulate(1, steps, seed=steps)
     lengths = np.array([steps])
-    params = preset()
+    estep, _, start = generated_pass(x, lengths, preset())
+    estep(start)  # generation and compilation (or the kernel cache)
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        fused_estep(x, lengths, params)
+        estep(start)
         times.append(time.perf_counter() - t0)
     seconds = float(np.median(times))
     reset = _reset_peak()
     before = _rss_mib("VmRSS")
     tracemalloc.start()
-    fused_estep(x, lengths, params)
+    estep(start)
     _, traced = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     peak = _rss_mib("VmHWM")

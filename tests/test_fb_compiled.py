@@ -10,11 +10,8 @@ from scipy.special import logsumexp
 
 pytest.importorskip("numba")
 
-from fabdsl.engine import fb_compiled  # noqa: E402
-from fabdsl.engine.fb_compiled import (  # noqa: E402
-    forward_backward_indexed,
-    gaussian_em_stats,
-)
+from fabdsl.engine import fb_compiled, fb_driver  # noqa: E402
+from fabdsl.engine.fb_compiled import forward_backward_indexed  # noqa: E402
 from fabdsl.engine.forward_backward import forward_backward  # noqa: E402
 
 
@@ -28,7 +25,7 @@ def mode(request, monkeypatch):
 
         if numba.get_num_threads() < 2:
             pytest.skip("one numba thread")
-        monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     return request.param
 
 
@@ -180,38 +177,11 @@ def test_chunk_starts_partition_the_sequences(n):
             assert steps.max() <= lengths.sum() / (len(starts) - 1) + 2 * lengths.max()
 
 
-def _gaussian_reference(x, lengths, log_p0, A, means, sds):
-    log_e = (-0.5 * np.log(2 * np.pi) - np.log(sds)
-             - 0.5 * ((x[..., None] - means) / sds) ** 2)
-    q, log_z, counts = _numpy_fb(log_e, log_p0, A[None], None, lengths)
-    return (log_z.sum(), q.sum(axis=(0, 1)), np.einsum("ntk,nt->k", q, x),
-            np.einsum("ntk,nt->k", q, x**2), counts[0], q[:, 0].sum(axis=0))
-
-
-@pytest.mark.parametrize("lengths", [[30, 1, 12, 30, 5, 17], [1100], [700, 257, 1], [1], [2]])
-def test_gaussian_stats_equal_numpy(lengths, mode):
-    rng = np.random.default_rng(len(lengths))
-    K, n, T = 3, len(lengths), max(lengths)
-    means = np.array([-2.0, 0.5, 3.0])
-    sds = np.array([0.5, 1.0, 0.7])
-    A = _stochastic(rng, (K, K))
-    log_p0 = np.log(_stochastic(rng, K))
-    x = rng.normal(size=(n, T)) * 2.5
-    x[:, T // 2] = 40.0  # an outlier: every state's density underflows without the shift
-    mask = np.arange(T)[None, :] < np.asarray(lengths)[:, None]
-    x = np.where(mask, x, 0.0)
-    ours = gaussian_em_stats(x, lengths, log_p0, A, means, sds)
-    ref = _gaussian_reference(x, np.asarray(lengths), log_p0, A, means, sds)
-    assert ours[0] == pytest.approx(ref[0], rel=1e-9)
-    for got, want in zip(ours[1:], ref[1:], strict=True):
-        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
-
-
 def _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, index, lengths):
     """The threaded kernel and the kernel of a `jobs` worker (serial_only) agree bitwise."""
-    monkeypatch.setattr(fb_compiled, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
-    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
+    monkeypatch.setattr(fb_driver, "_SERIAL_ONLY", True)
     serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
     for a, b in zip(threaded, serial, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -21,7 +21,7 @@ import fabdsl as fd  # noqa: E402
 from fabdsl.compiler import fused  # noqa: E402
 from fabdsl.compiler.emissions import FamilyEmission  # noqa: E402
 from fabdsl.compiler.family import CompiledFamily  # noqa: E402
-from fabdsl.engine import fb_compiled, fb_fused  # noqa: E402
+from fabdsl.engine import fb_driver, fb_fused  # noqa: E402
 from fabdsl.engine.forward_backward import forward_backward  # noqa: E402
 from fabdsl.language.model import Variable  # noqa: E402
 
@@ -217,7 +217,7 @@ def mode(request, monkeypatch):
 
         if numba.get_num_threads() < 2:
             pytest.skip("one numba thread")
-        monkeypatch.setattr(fb_fused, "PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     return request.param
 
 
@@ -251,7 +251,7 @@ def test_threaded_results_do_not_depend_on_scheduling(monkeypatch):
 
     if numba.get_num_threads() < 2:
         pytest.skip("one numba thread")
-    monkeypatch.setattr(fb_fused, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     lengths = np.random.default_rng(4).integers(0, 60, size=37)
     runs = [run_both("normal (gaussian_hmm.py)", 4, return_q=False, lengths=lengths)[1]
             for _ in range(3)]
@@ -265,9 +265,9 @@ def test_serial_only_is_respected(monkeypatch):
     """A forked worker (serial_only) never enters a parallel region, and gives the bits
     of the threaded run: the mode (chunks, or one sequence split in two) follows the
     data, and only whether its pieces run on two threads follows serial_only."""
-    monkeypatch.setattr(fb_fused, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     threaded = run_both("categorical", 5, lengths=[30])[1]
-    monkeypatch.setattr(fb_compiled, "_SERIAL_ONLY", True)
+    monkeypatch.setattr(fb_driver, "_SERIAL_ONLY", True)
     serial = run_both("categorical", 5, lengths=[30])[1]
     assert np.array_equal(threaded.log_z, serial.log_z)
     assert np.array_equal(threaded.stats, serial.stats)

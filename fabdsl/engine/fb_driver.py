@@ -1,0 +1,305 @@
+"""The one compiled scaled forward-backward driver, its emission reader a parameter.
+
+Both compiled E-steps run the passes of :mod:`fabdsl.engine.fb_passes`:
+:mod:`fabdsl.engine.fb_compiled` reads a precomputed (n, T, K) log-emission array,
+:mod:`fabdsl.engine.fb_fused` evaluates a family's log-density and reduces the posteriors
+to its M-step statistics inside the pass. What differs is the *reader*, three functions
+the passes call:
+
+- ``source(data, i, L) -> src``: what the reader needs of sequence i (a tuple), from its
+  arrays ``data``;
+- ``emit(src, t0, nb, lz)``: ``lz[j K + k] = log e[t0 + j, k]`` for j < nb;
+- ``take(src, t, base, g, ig, lz, la, ls)``: reduce the posterior ``g[k] * ig`` of step t
+  (its log emissions at ``lz[base:]``) into the reader's accumulators la (R, K) and
+  ls (S, W, K), whose shapes the caller chooses.
+
+The passes themselves write the posteriors (``keep``: the store is then the output q) and
+the transition counts (``pairs``). :func:`entries` instantiates the passes for a reader's
+source text, in a generated module (see fb_passes for why not with function arguments);
+given a directory, numba caches it there, so a reader compiles once per machine, not
+once per process. :func:`run` chooses the mode and runs it.
+
+How the work is spread over threads:
+
+- many sequences: contiguous chunks of sequences handed to the threads one at a time, each
+  chunk with its own accumulators (no atomics; a numpy sum over chunks at the end), each
+  thread with its own alpha store;
+- one long sequence: split at m = L / 2. In a first parallel region one thread runs the
+  forward recursion over [0, m) storing alpha while another runs the backward recursion
+  over [m, L) storing beta; in a second region the first continues forward over [m, L)
+  and the second backward over [0, m), each forming the posteriors of its half from the
+  stored other recursion. Two cores, the one (T, K) store, about half the time (1.9x
+  measured);
+- small problems run on the calling thread: a parallel region costs a scheduler time
+  slice whenever another process holds a core.
+
+The chunks and the split depend on the data alone, never on the threads, and partial
+sums are added in chunk (role) order: one thread (a ``jobs`` worker) and two give the
+same bits. One thread running the phases in turn with m = L is the classic scaled
+forward-backward, which is what the chunked mode does.
+
+numba is imported on the first use, never at import.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import sys
+from functools import cache, lru_cache
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from . import fb_modules
+
+# Chunks of sequences: about CHUNK_WORK steps x K^2 each, at most MAX_CHUNKS. Their number
+# depends on the data alone, never on the threads, and their sums are added in chunk
+# order. Handed out one at a time, so unequal lengths and a busy core balance.
+CHUNK_WORK = 2**16
+MAX_CHUNKS = 64
+# steps x K^2 from which threads pay (measured: 400 x 30 at K = 8, 2.1 ms serial, 1.4 ms
+# on two threads; 100 x 30, 0.55 and 0.38 ms)
+PARALLEL_MIN_WORK = 2**17
+_SERIAL_ONLY = False  # set in forked workers, see `serial_only`
+
+
+
+@cache
+def serial_only() -> None:
+    """Never start numba's threads in this process: a forked worker (``jobs``) inherits
+    the parent's thread pool state, which threading layers such as OpenMP do not survive;
+    the workers are the parallelism there."""
+    global _SERIAL_ONLY
+    _SERIAL_ONLY = True
+
+
+def available() -> bool:
+    """Whether numba can be imported (a broken install counts as absent)."""
+    try:
+        import numba  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+# The lines after the passes and the reader in a generated module: numba bound, and every
+# function named in the passes' and the reader's _JIT jitted, to be cached with it
+_WRAP = """
+import numba as _numba
+
+prange = _numba.prange
+_thread_id = _numba.get_thread_id
+for _name, _options in {**_JIT, **READER_JIT}.items():
+    globals()[_name] = _numba.njit(nogil=True, cache=_CACHE, **_options)(globals()[_name])
+"""
+
+
+class Entries(NamedTuple):
+    """The compiled loops of one reader (see :data:`ENTRIES`)."""
+
+    chunks: object
+    chunks_serial: object
+    split: object
+    split_serial: object
+    module: object  # the generated module (see fb_modules.call)
+
+
+@cache
+def _stamp() -> str:
+    """What the generated code depends on besides its text: numba and Python."""
+    import numba
+
+    return hashlib.sha256(f"{numba.__version__} {sys.version}".encode()).hexdigest()[:16]
+
+
+def reader_text(*functions, jit: str, extra: str = "") -> str:
+    """A reader's text for :func:`entries`: the plain Python functions' source, `extra`
+    lines (constants, imports), and ``READER_JIT = `` `jit` (a dict literal: written out,
+    since the repr of a set of flags changes order between processes)."""
+    parts = [inspect.getsource(f) for f in functions]
+    return "\n\n".join([extra, *parts, f"READER_JIT = {jit}\n"])
+
+
+def entries(reader: str, directory: Path | None, namespace: dict | None = None) -> Entries:
+    """The passes instantiated for a reader: generated, loaded (from `directory` if given).
+
+    Parameters
+    ----------
+    reader : str
+        Python source defining ``source``, ``emit`` and ``take`` as plain Python
+        functions, with any names they use, and ``READER_JIT`` (name -> numba options of
+        each function to jit, those three included); see :func:`reader_text`. The text
+        is the key of the module, so it must not import what may change unseen.
+    directory : path or None
+        Where the generated module is kept, so that numba caches its compilation; None:
+        in memory, compiled again in each process.
+    namespace : dict, optional
+        Objects the reader uses without importing them (forces an in-memory module).
+    """
+    if not available():
+        raise ImportError(
+            "fabdsl's compiled forward-backward needs numba (pip install numba); "
+            "use fabdsl.engine.forward_backward.forward_backward without it"
+        )
+    text = (f"# generated by fabdsl.engine.fb_driver from fb_passes.py and a reader; "
+            f"{_stamp()}\n{_passes_text()}\n\n# --- the reader\n{reader}\n{_WRAP}")
+    module = fb_modules.load(text, directory, namespace)
+    return Entries(module._chunks, module._chunks_serial, module._split, module._split_serial,
+                   module)
+
+
+@cache
+def _passes_text() -> str:
+    return (Path(__file__).parent / "fb_passes.py").read_text(encoding="utf-8")
+
+
+# --- running ------------------------------------------------------------------------------
+
+
+def chunk_count(work: int) -> int:
+    """Chunks for `work` steps x K^2: a function of the data, not of the threads."""
+    return int(min(MAX_CHUNKS, max(1, work // CHUNK_WORK)))
+
+
+def chunk_starts(lengths: np.ndarray, n_chunks: int) -> np.ndarray:
+    """Cut the sequences into at most n_chunks contiguous chunks of about equal steps."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    if len(lengths) <= 2**16:  # every E-step of a fit asks again with the same lengths
+        return _cached_starts(lengths.tobytes(), n_chunks)
+    return starts_of(lengths, n_chunks)
+
+
+@lru_cache(maxsize=8)
+def _cached_starts(key: bytes, n_chunks: int) -> np.ndarray:
+    return starts_of(np.frombuffer(key, dtype=np.int64), n_chunks)
+
+
+def starts_of(lengths: np.ndarray, n_chunks: int) -> np.ndarray:
+    """`chunk_starts` without its cache."""
+    n = len(lengths)
+    cum = np.cumsum(lengths)
+    if n_chunks <= 1 or n <= 1 or cum[-1] == 0:
+        return np.array([0, n], dtype=np.int64)
+    targets = cum[-1] * np.arange(1, n_chunks) / n_chunks
+    cuts = np.searchsorted(cum, targets, side="left") + 1
+    return np.unique(np.concatenate([[0], np.minimum(cuts, n), [n]])).astype(np.int64)
+
+
+def checked_lengths(lengths, n: int, T: int) -> np.ndarray:
+    """`lengths` as int64 (n,), each in [0, T]; ValueError otherwise."""
+    lengths = np.asarray(lengths)
+    if lengths.shape != (n,):
+        raise ValueError(f"lengths need shape ({n},), got {lengths.shape}")
+    lengths = lengths.astype(np.int64)
+    if n and (lengths.min() < 0 or lengths.max() > T):
+        raise ValueError(f"lengths must lie in [0, {T}]")
+    return lengths
+
+
+def checked_transitions(A, index, lengths: np.ndarray, K: int, n: int, T: int):
+    """(A as C-contiguous (M, K, K), index as (n, T) int64, or a dummy when M = 1)."""
+    A = np.asarray(A, dtype=np.float64)
+    if A.ndim == 2:
+        A = A[None]
+    if A.ndim != 3 or A.shape[1:] != (K, K) or A.shape[0] < 1:
+        raise ValueError(f"transition matrices need shape (M, {K}, {K}), got {A.shape}")
+    A = np.ascontiguousarray(A)
+    M = A.shape[0]
+    if M == 1:
+        return A, np.zeros((1, 1), dtype=np.int64)  # never read with M = 1
+    if index is None:
+        raise ValueError(f"index is needed with {M} transition matrices")
+    index = np.ascontiguousarray(index, dtype=np.int64)
+    if index.shape != (n, T):
+        raise ValueError(f"index needs shape ({n}, {T}), got {index.shape}")
+    if index.size and (index.min() < 0 or index.max() >= M):  # then look closer:
+        # only steps 1 .. length - 1 are read
+        used = (np.arange(T)[None, :] < lengths[:, None]) & (np.arange(T) >= 1)[None, :]
+        if used.any() and (index[used].min() < 0 or index[used].max() >= M):
+            raise ValueError(f"index values must lie in [0, {M}) on steps 1 .. length - 1")
+    return A, index
+
+
+def run(entry: Entries, data: tuple, p0: np.ndarray, A: np.ndarray, index: np.ndarray,
+        lengths: np.ndarray, pairs: bool, q: np.ndarray | None, reductions: tuple):
+    """Choose the chunked or split mode, threaded or not, and run the reader's entries.
+
+    Parameters
+    ----------
+    entry : Entries
+        The reader's compiled loops.
+    data : tuple
+        The reader's arrays, handed to its ``source``.
+    p0 : (K,) float
+        Initial distribution.
+    A : (M, K, K) float, C-contiguous
+        Transition matrices; `index` (n, T) int64 picks one per step when M > 1.
+    lengths : (n,) int64
+        Sequence lengths.
+    pairs : bool
+        Accumulate transition counts.
+    q : (n, T, K) float or None
+        Zeros: the posteriors are written there (it is also the alpha/beta store).
+    reductions : ((R, K), (S, W, K))
+        Shapes of the reader's accumulators la and ls.
+
+    Returns
+    -------
+    log_z (n,), outer (M, K, K) (times A: the counts), la (R, K), ls (S, W, K), each summed
+    over chunks (or halves) in order.
+    """
+    import numba
+
+    n = len(lengths)
+    M, K = A.shape[0], A.shape[1]
+    AT = np.ascontiguousarray(A.transpose(0, 2, 1))
+    threads = numba.get_num_threads()
+    work = int(lengths.sum()) * K * K
+    log_z = np.zeros(n)
+    keep = q is not None
+    t_store = max(1, int(lengths.max()) if n else 1)
+    la_shape, ls_shape = reductions
+    parallel = not _SERIAL_ONLY and threads >= 2 and work >= PARALLEL_MIN_WORK
+
+    # a single sequence is split in two halves met from both ends, on two threads if
+    # there are, else one after the other: chosen by the data, so the bits are the same
+    if n == 1 and work >= PARALLEL_MIN_WORK:
+        split = entry.split if parallel else entry.split_serial
+        outer = np.zeros((2, M, K, K))
+        ltot = np.zeros((2, *la_shape))
+        stot = np.zeros((2, *ls_shape))
+        part = np.zeros(2)
+        store = q[0] if keep else np.empty((t_store, K))
+        m = max(1, int(lengths[0]) // 2)
+        args = (p0, A, AT, index, lengths, pairs, keep, store, np.empty((2, K)), outer, ltot,
+                stot, part, *data)
+        for phase in (0, 1):
+            fb_modules.call(entry.module, split, phase, m, 0, *args)
+        log_z[0] = part.sum()
+        return log_z, outer.sum(axis=0), ltot.sum(axis=0), stot.sum(axis=0)
+
+    starts = chunk_starts(lengths, chunk_count(work))
+    n_chunks = len(starts) - 1
+    threaded = parallel and n_chunks > 1
+    slots = threads if threaded else 1
+    store = np.empty((1, 1, K)) if keep else np.empty((slots, t_store, K))
+    outer = np.zeros((n_chunks, M, K, K))
+    ltot = np.zeros((n_chunks, *la_shape))
+    stot = np.zeros((n_chunks, *ls_shape))
+    qq = q if keep else np.zeros((1, 1, K))
+    args = (starts, p0, A, AT, index, lengths, pairs, keep, qq, store, outer, ltot, stot, log_z,
+            *data)
+    if not threaded:
+        fb_modules.call(entry.module, entry.chunks_serial, *args)
+    else:
+        # chunks handed out one at a time: with numba's default static split a region
+        # lasts as long as its slowest thread, e.g. one sharing its core with a process
+        previous = numba.set_parallel_chunksize(1)
+        try:
+            fb_modules.call(entry.module, entry.chunks, *args)
+        finally:
+            numba.set_parallel_chunksize(previous)
+    # chunk order, not thread order: the sums do not depend on the scheduling
+    return log_z, outer.sum(axis=0), ltot.sum(axis=0), stot.sum(axis=0)
