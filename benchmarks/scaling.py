@@ -6,9 +6,9 @@ compiled forward-backward kernel; data are sequences of 1000 steps (n * T from 1
 resident memory (ru_maxrss) is that size's own: one E-step for warm-up, then the median of
 the timed iterations (E-step, M-step and exact criterion).
 
-``--engine fused`` times `FusedEngine` (the generated fused E-step), which `fd.fit` runs on
-such data from 2^18 steps; ``--engine auto`` the engine `fd.fit` picks at each size. The
-numba compile of a generated kernel is not timed.
+``--engine fused`` times the engine with the fused kernel (the generated E-step), which
+`fd.fit` runs on such data from 2^18 steps; ``--engine auto`` the engine `fd.fit` picks at
+each size. The numba compile of a generated kernel is not timed.
 
     python benchmarks/scaling.py [--max-exponent 7] [--repeats 3] [--engine compiled]
 """
