@@ -1,5 +1,10 @@
 """The ``fabdsl`` command line: fit, simulate, check, evaluate. A thin layer over
-`fabdsl.api`, `fabdsl.agent` and `fabdsl.baselines`."""
+`fabdsl.api`, `fabdsl.agent` and `fabdsl.baselines`.
+
+This module imports only the standard library at first: `main` installs the interrupt
+handler (`fabdsl.interrupt`) before numpy, sympy and numba are imported, so that a Ctrl-C
+at any point ends the run the same way.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +16,9 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
-from . import __version__, agent, api
+from . import __version__, interrupt
 from .errors import FabdslError, FabdslWarning
-from .io.atomic import write_atomic
+from .io.atomic import check_target, write_atomic
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -27,6 +30,18 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit code (0, 2 for a user error).
+
+    An interrupt (Ctrl-C) ends the process at once with exit code 130 and writes nothing
+    (`fabdsl.interrupt`)."""
+    previous = interrupt.install()
+    try:
+        return _main(argv)
+    finally:
+        interrupt.restore(previous)
+
+
+def _main(argv) -> int:
     warnings.showwarning = _show_warning
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -38,9 +53,22 @@ def main(argv: list[str] | None = None) -> int:
     except FabdslError as exc:
         print(f"fabdsl: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("fabdsl: interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except SystemExit as exc:  # a model file that exits: an error, not a silent success
+        print(f"fabdsl: error: the run was ended by sys.exit({exc.code!r}) before it "
+              f"finished; nothing was written", file=sys.stderr)
+        return 2
+
+
+def _seed(text: str) -> int:
+    """argparse type of --seed: numpy's generators take a non-negative integer."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value}: expected an integer of at least 0 (a "
+                                         f"random generator's seed is non-negative)")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=5, metavar="F",
                    help="cv: folds over sequences (default 5)")
     p.add_argument("--restarts", type=int, default=3, metavar="R")
-    p.add_argument("--seed", type=int, default=0, metavar="S")
+    p.add_argument("--seed", type=_seed, default=0, metavar="S")
     p.add_argument("--max-iter", type=int, default=300, metavar="N")
     p.add_argument("--tol", type=float, default=1e-7, metavar="X",
                    help="relative change of the criterion that counts as converged")
@@ -88,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(tcp://host:8786); the workers read the DATA shards, so the paths "
                         "must be valid on them (the 'dask' extra)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress and no summary")
+    p.add_argument("--reproducible", action="store_true",
+                   help="leave out of the result file the fields that differ between "
+                        "identical runs (seconds, options.jobs), so that two runs compare "
+                        "equal with cmp")
     p.set_defaults(run=run_fit)
 
     p = sub.add_parser("simulate", help="simulate data from a model with given parameters")
@@ -96,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameters: a truth file or a result file")
     p.add_argument("--n", type=int, required=True, help="number of sequences")
     p.add_argument("--T", type=int, required=True, help="steps per sequence")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--record-rewards", action="store_true",
                    help="also write the rewards of the true states as 'rewards'")
     p.add_argument("-o", "--out", required=True, metavar="DATA", help="output .npz")
@@ -114,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=100, metavar="N", help="agents (default 100)")
     p.add_argument("--steps", type=int, default=100, metavar="T",
                    help="steps per agent (default 100)")
-    p.add_argument("--seed", type=int, default=0, metavar="S")
+    p.add_argument("--seed", type=_seed, default=0, metavar="S")
     p.add_argument("--oracle", action="store_true",
                    help="also evaluate the true policy of the state (it sees the state)")
     p.add_argument("--json", metavar="OUT", help="write the evaluation (.json)")
@@ -174,13 +206,18 @@ class Progress:
 
 
 def run_fit(args) -> int:
+    from . import api, guards
+
     if args.max_states is not None and args.max_states < 1:
         raise FabdslError(f"--max-states {args.max_states}: expected an integer of at least 1")
+    inputs = [("model file", args.model)] + [("data file", d) for d in args.data]
+    if args.out:
+        check_target(args.out, "result file", inputs)
     model = api.load_model(args.model)
     # on a cluster the workers read the shards; here they are read and checked at once
     data = args.data if args.dask else api.load_data(args.data, model)
-    if args.out:
-        _check_writable(args.out, "result file")
+    if not args.dask:
+        guards.check_fit_memory(model, data, args.max_states)
     extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}
     if args.dask:
         extra["dask"] = args.dask
@@ -193,7 +230,7 @@ def run_fit(args) -> int:
         if progress is not None:
             progress.close()
     if args.out:
-        result.save(args.out)
+        result.save(args.out, reproducible=args.reproducible, inputs=inputs)
     if not args.quiet:
         print(result.summary())
         if args.out:
@@ -226,13 +263,17 @@ def _baseline_options(args) -> dict:
 
 
 def run_evaluate(args) -> int:
+    from . import agent, api
+
     for flag, value in (("--agents", args.agents), ("--steps", args.steps)):
         if value < 1:
             raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
     env_model = api.load_model(args.env)
     agent_model = api.load_model(args.model) if args.model else env_model
+    inputs = [("result file", args.result), ("environment model file", args.env),
+              ("parameters file", args.params), ("model file", args.model)]
     if args.json:
-        _check_writable(args.json, "evaluation file")
+        check_target(args.json, "evaluation file", inputs)
     evaluation = agent.evaluate(args.result, env_model, args.params, n_agents=args.agents,
                                 n_steps=args.steps, seed=args.seed, model=agent_model)
     print(f"agent: {evaluation.agent}")
@@ -246,25 +287,33 @@ def run_evaluate(args) -> int:
         out["oracle"] = oracle.to_dict()
     if args.json:
         text = json.dumps(out, indent=1)
-        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file")
+        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file",
+                     inputs=inputs)
         print(f"evaluation written to {args.json}")
     return 0
 
 
 def run_simulate(args) -> int:
+    import numpy as np
+
+    from . import api
+
+    inputs = [("model file", args.model), ("parameters file", args.params)]
+    check_target(args.out, "data file", inputs)
     model = api.load_model(args.model)
     arrays = api.simulate(model, args.params, n=args.n, T=args.T, seed=args.seed,
                           record_rewards=args.record_rewards)
     arrays["seed"] = np.array(args.seed)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="data file")
+    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="data file",
+                 inputs=inputs)
     print(f"wrote {args.n} sequences of {args.T} steps to {args.out}")
     return 0
 
 
 def run_plot(args) -> int:
-    from . import plot  # matplotlib only when plotting
+    from . import api, plot  # matplotlib only when plotting
 
     result = api.read_result(args.result)
     truth = api.read_result(args.truth, what="truth file") if args.truth else None
@@ -274,36 +323,59 @@ def run_plot(args) -> int:
     if (args.data is None) != (args.model is None):
         raise FabdslError("--data and --model go together: the sequence plot needs the model "
                           "the result was fitted with")
+    inputs = [("result file", args.result), ("truth file", args.truth),
+              ("data file", args.data), ("model file", args.model)]
+    names = ["trace.png", "policies.png"] + (["sequence.png"] if args.data else [])
+    for name in names:
+        check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
     figures = []
-    fig, ax = plot.new_figure()
-    plot.plot_trace(result, ax=ax)
-    figures.append((fig, out / "trace.png"))
-    fig, ax = plot.new_figure()
-    plot.plot_policies(result, truth, ax=ax)
-    figures.append((fig, out / "policies.png"))
-    if args.data is not None:
-        fig = plot.plot_sequence(result, args.data, i=args.sequence,
-                                 model=api.load_model(args.model))
-        figures.append((fig, out / "sequence.png"))
+    with _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
+                                                    if args.truth else "")):
+        fig, ax = plot.new_figure()
+        plot.plot_trace(result, ax=ax)
+        figures.append((fig, out / "trace.png"))
+        fig, ax = plot.new_figure()
+        plot.plot_policies(result, truth, ax=ax)
+        figures.append((fig, out / "policies.png"))
+        if args.data is not None:
+            fig = plot.plot_sequence(result, args.data, i=args.sequence,
+                                     model=api.load_model(args.model))
+            figures.append((fig, out / "sequence.png"))
     for fig, path in figures:
-        plot.save_figure(fig, path)
+        plot.save_figure(fig, path, inputs=inputs)
         print(f"wrote {path}")
     return 0
 
 
+class _Malformed:
+    """Errors of reading a hand-edited or damaged result's fields, as a FabdslError.
+
+    `plot` reads a result file's fields as the drawing goes (history entries, state
+    policies); a field that is null, missing or of the wrong type raises one of these."""
+
+    ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError)
+
+    def __init__(self, what: str):
+        self.what = what
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if kind is not None and issubclass(kind, self.ERRORS):
+            raise FabdslError(f"{self.what}: a field is missing or malformed "
+                              f"({kind.__name__}: {exc}); expected the layout of "
+                              f"docs/file-formats.md") from None
+        return False
+
+
 def run_check(args) -> int:
+    from . import api
+
     model = api.load_model(args.model)
     print(model.describe())
     return 0
-
-
-def _check_writable(path, what):
-    p = Path(path)
-    if p.exists() and p.is_dir():
-        raise FabdslError(f"{what} {p} is a folder")
-    if not (p.parent if str(p.parent) else Path(".")).is_dir():
-        raise FabdslError(f"{what} {p} cannot be written: the folder {p.parent} does not exist")
 
 
 if __name__ == "__main__":

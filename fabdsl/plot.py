@@ -47,11 +47,12 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.0), **kwargs):
     return fig, axes
 
 
-def save_figure(fig, path: str | Path, dpi: int = 120) -> None:
-    """Write `fig` as a PNG atomically: rendered in memory, then a temporary file renamed."""
+def save_figure(fig, path: str | Path, dpi: int = 120, inputs=()) -> None:
+    """Write `fig` as a PNG atomically: rendered in memory, then a temporary file renamed;
+    `inputs` (``(description, path)``) are files `path` may not be."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    write_atomic(path, lambda fh: fh.write(buf.getvalue()), what="figure")
+    write_atomic(path, lambda fh: fh.write(buf.getvalue()), what="figure", inputs=inputs)
 
 
 def _as_dict(result) -> dict:

@@ -12,11 +12,18 @@ import numpy as np
 from . import __version__
 from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
+from .guards import check_finite_result
 from .io.atomic import write_atomic
 from .io.data import Dataset, dataset_from_arrays, load_data
 from .io.params import params_to_json
 
 FORMAT_VERSION = 1
+
+# The fields that differ between two identical runs: the time taken (top level and per
+# grid point of a baseline) and the number of processes, which never changes the result.
+# ``reproducible=True`` (``fabdsl fit --reproducible``) leaves them out, so that `cmp`
+# can compare two result files.
+RUN_DEPENDENT = ("seconds", "options.jobs", "grid[].seconds")
 
 
 @dataclass
@@ -57,6 +64,11 @@ class FitResult:
     grid: list | None = None  # baselines (fabdsl.baselines): one entry per (K, J) fitted
     occupancy_sums: np.ndarray | None = field(default=None, repr=False)  # without q
 
+    def __post_init__(self):
+        # a non-finite criterion or parameter is a failed fit, never a result (issue 14)
+        check_finite_result(self.wfic, self.train_log_likelihood, self.parameters(),
+                            self.criterion)
+
     @property
     def n_states(self) -> int:
         return len(self.states)
@@ -84,7 +96,8 @@ class FitResult:
         """`states`, `transition` and `initial` as in the result file."""
         return params_to_json(self.model, self.states, self.params, self.occupancy)
 
-    def to_dict(self) -> dict:
+    def to_dict(self, reproducible: bool = False) -> dict:
+        """The result file's object; `reproducible` leaves out `RUN_DEPENDENT`."""
         out = {
             "format_version": FORMAT_VERSION,
             "fabdsl_version": __version__,
@@ -108,12 +121,25 @@ class FitResult:
         }
         if self.grid is not None:
             out["grid"] = self.grid
+        if reproducible:
+            out = _without_run_dependent(out)
         return _finite(out)
 
-    def save(self, path: str | Path) -> None:
-        """Write the result file atomically."""
-        text = json.dumps(self.to_dict(), indent=1)
-        write_atomic(path, lambda fh: fh.write(text.encode()), what="result file")
+    def save(self, path: str | Path, reproducible: bool = False,
+             inputs: tuple = ()) -> None:
+        """Write the result file atomically.
+
+        Parameters
+        ----------
+        reproducible
+            Leave out the fields that differ between identical runs (`RUN_DEPENDENT`).
+        inputs
+            ``(description, path)`` of the files the fit read; `path` may not be one of
+            them (`fabdsl.io.atomic.check_target`).
+        """
+        text = json.dumps(self.to_dict(reproducible), indent=1)
+        write_atomic(path, lambda fh: fh.write(text.encode()), what="result file",
+                     inputs=inputs)
 
     def summary(self) -> str:
         d = self.data_info
@@ -147,6 +173,15 @@ class FitResult:
         if self.grid:
             lines.extend(_grid_lines(self.grid))
         return "\n".join(lines)
+
+
+def _without_run_dependent(out: dict) -> dict:
+    out = dict(out)
+    out.pop("seconds", None)
+    out["options"] = {k: v for k, v in out["options"].items() if k != "jobs"}
+    if "grid" in out:
+        out["grid"] = [{k: v for k, v in row.items() if k != "seconds"} for row in out["grid"]]
+    return out
 
 
 def _grid_lines(grid: list) -> list[str]:

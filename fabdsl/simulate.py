@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .guards import check_simulate_memory
+
 
 def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
              rng: np.random.Generator, record_rewards: bool = False) -> dict[str, np.ndarray]:
@@ -13,6 +15,7 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     `states` are indices into the model's state values; `states` in the output are indices
     into those same declared values (0-based).
     """
+    check_simulate_memory(compiled, n, T)
     values = compiled.values[states]
     K = len(states)
     trans = compiled.transition_piece()

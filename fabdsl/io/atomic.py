@@ -1,33 +1,112 @@
-"""Writing output files whole or not at all: a temporary file beside the target, renamed."""
+"""Writing output files whole or not at all, and only where an output belongs.
+
+The output policy (docs/file-formats.md, "Output files"):
+
+- only regular files are written: a target that exists must be a regular file, so a
+  folder, a device (``/dev/full``), a FIFO or a socket is refused, and so is a symbolic
+  link (it is not followed: replacing it would turn the link into a file, and writing
+  through it would write somewhere the command line does not name);
+- an output that is one of the command's inputs (the same path, or the same file by
+  another name: `os.path.samefile`) is refused, so that a typo cannot destroy the data,
+  the model or the parameters;
+- the bytes go to a temporary file in the target's folder, which is renamed over the
+  target (`os.replace`, atomic on POSIX), so a reader sees the old file or the new one;
+- an interrupt removes the temporary file and writes nothing (`fabdsl.interrupt`).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import stat
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from .. import interrupt
 from ..errors import FabdslError
 
 
-def write_atomic(path: str | Path, write: Callable, what: str = "output file") -> None:
-    """Call ``write(file_object)`` on a temporary binary file, then rename it to `path`."""
+def check_target(path: str | Path, what: str = "output file",
+                 inputs: Iterable[tuple[str, str | Path]] = ()) -> Path:
+    """Refuse an output `path` the policy forbids; returns it as a Path.
+
+    Parameters
+    ----------
+    path
+        The output file.
+    what
+        What the file is, for messages ("result file").
+    inputs
+        ``(description, path)`` of every file the command reads ("data file", ...).
+    """
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
-        raise FabdslError(f"{what} {path}: the folder {directory} does not exist")
+        raise FabdslError(f"{what} {path} cannot be written: the folder {directory} does not "
+                          f"exist")
+    try:
+        info = os.lstat(path)
+    except FileNotFoundError:
+        info = None
+    except OSError as exc:
+        raise FabdslError(f"{what} {path} cannot be written: {exc.strerror or exc}") from None
+    if info is not None:
+        if stat.S_ISLNK(info.st_mode):
+            raise FabdslError(f"{what} {path} is a symbolic link (to {os.readlink(path)}); "
+                              f"links are not followed: name the file itself")
+        if stat.S_ISDIR(info.st_mode):
+            raise FabdslError(f"{what} {path} is a folder")
+        if not stat.S_ISREG(info.st_mode):
+            raise FabdslError(f"{what} {path} is not a regular file (a device, FIFO or "
+                              f"socket); only regular files are written")
+    for description, source in inputs:
+        if source is not None and _same(path, Path(source)):
+            raise FabdslError(f"{what} {path} is the {description} {source}; writing it "
+                              f"would overwrite an input: choose another name")
+    return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    if os.path.abspath(a) == os.path.abspath(b) or a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist
+        return False
+
+
+def write_atomic(path: str | Path, write: Callable, what: str = "output file",
+                 inputs: Iterable[tuple[str, str | Path]] = ()) -> None:
+    """Call ``write(file_object)`` on a temporary binary file, then rename it to `path`.
+
+    The target is checked against the output policy (`check_target`) first."""
+    path = check_target(path, what, inputs)
+    directory = path.parent if str(path.parent) else Path(".")
     tmp = None
     try:
-        with tempfile.NamedTemporaryFile("wb", dir=directory, prefix=f".{path.name}.",
-                                         suffix=".tmp", delete=False) as fh:
+        with interrupt.deferred():  # created and registered together
+            fh = tempfile.NamedTemporaryFile("wb", dir=directory, prefix=f".{path.name}.",
+                                             suffix=".tmp", delete=False)
             tmp = fh.name
+            interrupt.register(tmp)
+        with fh:
             write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would: mkstemp makes it 0600
-        os.replace(tmp, path)
+        with interrupt.deferred():  # renamed and recorded together
+            check_target(path, what)  # the target may have changed while we wrote
+            os.replace(tmp, path)
+            interrupt.committed(tmp, path)
+            tmp = None
     except OSError as exc:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
         raise FabdslError(f"{what} {path} cannot be written: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            interrupt.discard(tmp)
 
 
 def _umask() -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError, FabdslWarning
+from ..guards import check_scale
 
 KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed")
 
@@ -91,14 +93,69 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise DataError(f"data file {path}: no such file")
+    if path.is_dir():
+        raise DataError(f"data file {path} is a folder; expected an .npz file")
+    kind = _sniff(path)
+    if kind != "zip":
+        raise DataError(f"data file {path}: {kind}; expected an .npz archive (np.savez) "
+                        f"with the key 'observations'")
     try:
+        _check_members(path)
         with np.load(path, allow_pickle=False) as npz:
             return {key: npz[key] for key in npz.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+    except DataError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged archive raises any of a dozen types
         raise DataError(
-            f"data file {path}: cannot be read as an .npz archive of plain arrays ({exc}); "
-            f"object arrays and pickles are refused"
+            f"data file {path}: cannot be read as an .npz archive of plain arrays "
+            f"({type(exc).__name__}: {exc}); object arrays and pickles are refused"
         ) from None
+
+
+def _check_members(path: Path) -> None:
+    """Read every member's .npy header before any array: a damaged or hostile header must
+    not make np.load allocate what it declares (a shape of 10^12 in a 1 kB file)."""
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                raise DataError(f"data file {path}: member {info.filename!r} is not an .npy "
+                                f"array; an .npz archive holds only arrays")
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                else:
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            key = info.filename[:-4]
+            if dtype.hasobject:
+                raise DataError(f"data file {path}: '{key}' holds Python objects (dtype "
+                                f"{dtype}); object arrays and pickles are refused")
+            declared = math.prod(shape) * dtype.itemsize
+            if declared > info.file_size:
+                raise DataError(f"data file {path}: '{key}' declares shape {shape} of "
+                                f"{dtype} ({declared} bytes) but holds {info.file_size} "
+                                f"bytes; the file is damaged")
+
+
+def _sniff(path: Path) -> str:
+    """'zip' for an .npz archive, else what the file looks like, for the message."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise DataError(f"data file {path}: cannot be read ({exc.strerror or exc})") from None
+    if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
+        return "zip"
+    if head.startswith(b"\x93NUMPY"):
+        return ("a single .npy array, not an archive: save the arrays by name with "
+                "np.savez(path, observations=..., actions=...)")
+    if not head:
+        return "the file is empty"
+    if head.lstrip()[:1] in (b"{", b"["):
+        return "this looks like a JSON file (a result or parameters file?)"
+    if head.startswith(b"\x80"):
+        return "a Python pickle, which is never loaded"
+    return f"not an .npz archive (it starts with bytes {head[:4]!r})"
 
 
 def load_data(path: str | Path, model) -> Dataset:
@@ -124,6 +181,7 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     lengths = _lengths(arrays.get("lengths"), n, T, source)
     mask = np.arange(T)[None, :] < lengths[:, None]
     _check_finite_or_nan(obs, mask, source, "observations")
+    check_scale(obs, mask, source, "observations")
     if obs_var.space.discrete:
         _check_categories(obs, mask, obs_var.space.n, source, "observations", allow_nan=True)
 
@@ -144,6 +202,7 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         if bad.any():
             i, t = np.argwhere(bad)[0]
             raise DataError(f"{source}: 'rewards' is not finite at sequence {i}, step {t}")
+        check_scale(rewards[..., None], mask, source, "rewards")
         rewards = np.where(mask, rewards, 0.0)
     elif decl.reward_spec == "recorded":
         raise DataError(
@@ -186,6 +245,7 @@ def _finite_steps(arrays, key, space, shape, mask, source, declared: str) -> np.
         i, t = np.argwhere(bad)[0]
         raise DataError(f"{source}: '{key}' has NaN or infinity at sequence {i}, step {t} "
                         f"({int(bad.sum())} such steps); {key} must be finite")
+    check_scale(out, mask, source, key)
     return out
 
 

@@ -44,6 +44,9 @@ def load_model_source(source: str, where: str, path: str | Path | None = None):
         exec(compile(source, here, "exec"), module.__dict__)
     except FabdslError as exc:
         raise ModelError(f"{where}: {exc}") from None
+    except SystemExit as exc:  # would end the command with its code, as if all went well
+        raise ModelError(f"{where} called sys.exit({exc.code!r}) while loading; a model "
+                         f"file declares a model and must not exit") from None
     except Exception as exc:
         tb = traceback.extract_tb(exc.__traceback__)
         line = next((f.lineno for f in reversed(tb) if f.filename == here), None)
