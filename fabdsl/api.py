@@ -20,6 +20,7 @@ from .compiler.model import CompiledModel, compile_model
 from .engine.fabps import Engine, FitOptions
 from .engine.search import run_search
 from .errors import FabdslError
+from .guards import check_fit_memory
 from .io.data import Dataset, concatenate, dataset_from_arrays
 from .io.data import load_data as _load_data
 from .io.modelfile import load_model_file
@@ -113,6 +114,7 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         return _baseline(model, data, criterion, max_states, restarts, seed, max_iter, tol,
                          progress, options)
     opts = _options(model, criterion, max_states, restarts, seed, max_iter, tol, moves, options)
+    check_fit_memory(model, data, opts.max_states)  # before any (n, T, K) array exists
     bound = model.bind(data)
     if opts.kernel == "fused":
         from .engine.fused_engine import fusable

@@ -100,8 +100,9 @@ def plot_trace(result, ax=None):
         raise FabdslError("plot_trace: the result has no iteration history")
     ax = _axes(ax)
     x = np.arange(1, len(history) + 1)
-    crit = np.array([np.nan if h.get("wfic") is None else h["wfic"] for h in history])
-    K = np.array([h["n_states"] for h in history])
+    # float() and int(): a hand-edited string is an error, not a category axis
+    crit = np.array([np.nan if h.get("wfic") is None else float(h["wfic"]) for h in history])
+    K = np.array([int(h["n_states"]) for h in history])
     name = d.get("criterion", "wfic")
     name = {"wfic": "wFIC", "fic": "FIC", "ml": "log-likelihood"}.get(name, name)
     ax.plot(x, crit, color="C0", lw=1.5, label=name)

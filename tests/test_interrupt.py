@@ -127,3 +127,15 @@ def test_main_restores_the_previous_handler():
     before = signal.getsignal(signal.SIGINT)
     assert main(["check", MODEL]) == 0
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_the_lazy_package_exports_the_same_objects():
+    """`import fabdsl` is light, and `fd.simulate` stays the function even after the
+    submodule fabdsl.simulate was imported (the import system would bind the module)."""
+    code = ("import sys, fabdsl as fd; light = 'numpy' not in sys.modules; "
+            "import fabdsl.simulate, fabdsl.api; "
+            "print(light, fd.simulate is fabdsl.api.simulate, fd.Model.__name__, "
+            "sorted(fd.__all__) == sorted(dir(fd)) or set(fd.__all__) <= set(dir(fd)))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    assert proc.stdout.split() == ["True", "True", "Model", "True"]
