@@ -95,10 +95,10 @@ def test_solved_mstep_is_cached_and_a_corrupt_entry_is_a_miss(tmp_path, monkeypa
     assert first >= 1
     fd.load_model("models/paper_synthetic.py")
     assert len(calls) == first  # the second compile read the solved roots from disk
-    entries = list(tmp_path.glob("*.pickle"))
+    entries = list(tmp_path.glob("*.json"))
     assert entries
     for entry in entries:
-        entry.write_bytes(b"not a pickle")
+        entry.write_bytes(b"not JSON")
     compiled = fd.load_model("models/paper_synthetic.py")
     assert len(calls) == 2 * first and compiled.policy.mstep.kind == "closed-form"
     assert cache.load("no such key") is None
