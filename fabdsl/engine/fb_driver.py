@@ -97,7 +97,7 @@ for _name, _options in {**_JIT, **READER_JIT}.items():
 
 
 class Entries(NamedTuple):
-    """The compiled loops of one reader (see :data:`ENTRIES`)."""
+    """The compiled loops of one reader (`_chunks`, ... of fb_passes) and their module."""
 
     chunks: object
     chunks_serial: object
