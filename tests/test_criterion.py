@@ -159,6 +159,17 @@ def occupancies(q, w):
     return N, Ndep, W
 
 
+def block_log(N):
+    """A per-state block's log count: log N, and 0 below one step, where no penalty may
+    turn into a bonus (docs/algorithm.md, the support floor)."""
+    return np.log(np.maximum(N, 1.0))
+
+
+def block_slope(D, N):
+    """The slope of (D / 2) block_log(N): D / (2 N), 0 below one step."""
+    return np.where(N >= 1.0, D / (2 * np.maximum(N, 1.0)), 0.0)
+
+
 def brute_force(kind, criterion, values, obs, act, w, tilt_params, eval_params, q_prev):
     """Path posterior of the FAB-tilted chain at `tilt_params` and the exact criterion
     E_P[log p*] + H(P) - penalties at `eval_params`.
@@ -181,8 +192,8 @@ def brute_force(kind, criterion, values, obs, act, w, tilt_params, eval_params, 
         log_delta = np.zeros((L, K))
         if penalised:
             for t in range(L):
-                log_delta[t] = (-D_eta / (2 * N0) - (t < L - 1) * D_lam / (2 * Ndep0)
-                                - w[i, t] * D_theta / (2 * W0))
+                log_delta[t] = (-block_slope(D_eta, N0) - (t < L - 1) * block_slope(D_lam, Ndep0)
+                                - w[i, t] * block_slope(D_theta, W0))
         A_t = [None] + [transition_matrix(kind, tilt_params, values, a[t - 1]) for t in range(1, L)]
         A_e = [None] + [transition_matrix(kind, eval_params, values, a[t - 1]) for t in range(1, L)]
         p0_t = np.log(tilt_params["initial"]["probs"])
@@ -212,10 +223,10 @@ def brute_force(kind, criterion, values, obs, act, w, tilt_params, eval_params, 
     value = expected + entropy
     if penalised:
         N, Ndep, W = occupancies(q, w)
-        value -= np.sum(0.5 * D_eta * np.log(N))
+        value -= np.sum(0.5 * D_eta * block_log(N))
         if D_lam:
-            value -= np.sum(0.5 * D_lam * np.log(Ndep))
-        value -= np.sum(0.5 * D_theta * np.log(W))
+            value -= np.sum(0.5 * D_lam * block_log(Ndep))
+        value -= np.sum(0.5 * D_theta * block_log(W))
         value -= sum(0.5 * D * np.log(Ng) for D, Ng in groups)
     return q, log_z_total, value
 
@@ -301,8 +312,8 @@ def test_criterion_of_untilted_posterior(kind):
     np.testing.assert_allclose(q_plain, q_bf, rtol=0, atol=1e-10)
     D_eta, D_lam, D_theta, groups = counts(kind, 3)
     N, Ndep, W = occupancies(q_bf, w)
-    pen = (np.sum(0.5 * D_eta * np.log(N)) + np.sum(0.5 * D_lam * np.log(Ndep))
-           + np.sum(0.5 * D_theta * np.log(W)) + sum(0.5 * D * np.log(g) for D, g in groups))
+    pen = (np.sum(0.5 * D_eta * block_log(N)) + np.sum(0.5 * D_lam * block_log(Ndep))
+           + np.sum(0.5 * D_theta * block_log(W)) + sum(0.5 * D * np.log(g) for D, g in groups))
     assert value == pytest.approx(value_ml - pen, rel=1e-10)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import sympy as sp
 
+from ..engine.criterion import support_floor
 from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
@@ -174,6 +175,12 @@ class MixtureEmission(Emission):
     def state_dims(self, params: dict, K: int) -> np.ndarray:
         return np.sum(params["active"] > 0, axis=1) - 1.0
 
+    def support_dims(self, params: dict, K: int) -> np.ndarray:
+        """The count whose support floor a state's W_k must reach: its simplex, J_k - 1,
+        and one component's D_c. Each further component has its own floor (`mstep`), so
+        a state is removed only when even its largest component is unsupported."""
+        return np.sum(params["active"] > 0, axis=1) - 1.0 + self.D
+
     def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
         return np.swapaxes(arr.reshape(self.J, K, *arr.shape[1:]), 0, 1)
 
@@ -251,8 +258,10 @@ class MixtureEmission(Emission):
         occ = np.einsum("nk,jnk->kj", wts, r)
         if shrink > 0:
             within = occ / np.maximum(np.sum(occ * active, axis=1, keepdims=True), 1e-300)
+            # the support floor one level down (engine/criterion.py): a component needs a
+            # weighted occupancy of at least support_floor(its D free parameters)
             small = active & ((occ < shrink * max(wts.sum(), 1e-300))
-                              | (within < self.min_weight))
+                              | (occ < support_floor(self.D)) | (within < self.min_weight))
             small[np.arange(K), np.argmax(np.where(active, occ, -1), axis=1)] = False
             if small.any():
                 active = active & ~small

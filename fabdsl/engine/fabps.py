@@ -8,13 +8,15 @@ initial distribution and step rewards.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..reductions import column_sums, total_dot
+from ..errors import FabdslWarning
+from ..reductions import column_sums, total_dot, weighted_column_sums
 from . import fb_compiled
-from .criterion import PenaltyTerm, fab_scales, penalty
+from .criterion import PenaltyTerm, fab_scales, penalty, shortfall, unsupported
 from .forward_backward import forward_backward
 from .init import initial_posterior
 from .problem import Problem
@@ -359,11 +361,35 @@ class Engine:
         # that sums over it run in one order wherever the state travels (see `jobs`)
         return renormalise(np.ascontiguousarray(q[..., keep]), self.mask)
 
-    def _too_small(self, q) -> np.ndarray:
+    def _too_small(self, q, w=None, params=None) -> np.ndarray:
+        """States to remove: N_k below shrink_threshold x the steps and, under a penalised
+        criterion, every state with a block whose occupancy is below its support floor (as
+        many steps as free parameters: `criterion.unsupported`). One state always survives;
+        if it is itself below the floor, a warning gives the figures."""
         occ = self.occupancy(q)
         small = occ < self.opt.shrink_threshold * self.n_steps
+        short = np.zeros_like(small)
+        if self.penalised and w is not None:
+            K = len(occ)
+            dims = self.penalty_dims(K, params)
+            for i, e in enumerate(self.p.emissions):  # a mixture's block holds its components
+                if params is not None and hasattr(e, "support_dims"):
+                    dims[i] = (dims[i][0], e.support_dims(params["emissions"][i], K))
+            block_occ = (q.term_occ if getattr(q, "term_occ", None) is not None  # sharded
+                         else [weighted_column_sums(t.coef, q)
+                               for t in self.penalty_terms(K, w, params)])
+            short = unsupported([D for _, D in dims], block_occ)
+            small |= short
         if small.all():
-            small[np.argmax(occ)] = False
+            keep = int(np.argmax(occ))
+            small[keep] = False
+            if short[keep] and not getattr(self, "_warned_support", False):
+                self._warned_support = True
+                warnings.warn(
+                    f"data too small for the asymptotics of the criterion: "
+                    f"{'; '.join(shortfall(dims, block_occ, keep))} ({self.n_steps} steps); the "
+                    f"criterion of this lone state is not an asymptotic approximation",
+                    FabdslWarning, stacklevel=2)
         return small
 
     # ---- the iteration ------------------------------------------------------------------------
@@ -378,7 +404,7 @@ class Engine:
             q, stats, H, _ = self.estep(state.states, state.params, logs, w, state.q,
                                         self.penalised)
             if self.penalised:
-                small = self._too_small(q)
+                small = self._too_small(q, w, state.params)
                 if small.any():  # the survivors' share of this posterior is the new q-bar
                     state = self.restrict(state, np.flatnonzero(~small), q)
                     state.history.append({"event": "shrink", "n_states": state.K})
