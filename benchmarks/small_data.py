@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor
@@ -165,24 +166,33 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", type=int, default=10)
     ap.add_argument("--restarts", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=1)
-    ap.add_argument("--out", type=Path, default=None, help="write every fit's record (JSON)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="append every data set's record (JSON lines)")
     args = ap.parse_args(argv)
-    cells = [(kind, nT, seed, args.restarts) for kind in args.models for nT in args.sizes
-             for seed in range(args.datasets)]
+    # data set by data set over all cells, so that an interrupted run covers every cell
+    cells = [(kind, nT, seed, args.restarts) for seed in range(args.datasets)
+             for nT in args.sizes for kind in args.models]
     t0 = time.perf_counter()
+    def report(row):  # one line per data set on stderr, as it finishes
+        picks = ", ".join(f"{m} K={row[m]['K']}" for m in ("fic", "bic", "hmmlearn") if m in row)
+        print(f"{row['model']} n·T={row['nT']} seed {row['seed']}: {picks} "
+              f"({row['seconds']:.0f} s)", file=sys.stderr, flush=True)
+        if args.out:  # one JSON line per data set
+            with open(args.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        return row
+
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(run_cell, *zip(*cells, strict=True)))
+            rows = [report(r) for r in pool.map(run_cell, *zip(*cells, strict=True))]
     else:
-        rows = [run_cell(*c) for c in cells]
+        rows = [report(run_cell(*c)) for c in cells]
     seconds = time.perf_counter() - t0
     print(table(rows, args.sizes, args.datasets))
     print(f"\n{len(cells)} data sets, {seconds:.0f} s wall on {args.jobs} process(es), "
           f"{args.restarts} restart(s) per fit, K from 1 to {K_MAX}")
     low = [(r["model"], r["nT"], r["seed"], m) for r in rows for m in ("fic", "bic")
            if r[m]["min_occupancy_over_floor"] < 1.0]
-    if args.out:
-        args.out.write_text(json.dumps({"rows": rows, "seconds": seconds}, indent=1))
     if low:
         print(f"selected states below the support floor: {low}")
         return 1

@@ -37,7 +37,9 @@ class FitOptions:
     seed: int = 0
     max_iter: int = 300
     tol: float = 1e-7
-    shrink_threshold: float = 1e-3  # states with N_k < threshold * (number of steps) are removed
+    # states with N_k < threshold * (number of steps) are removed, and states below the
+    # support floor (criterion.support_floor); 0 turns all shrinkage off
+    shrink_threshold: float = 1e-3
     moves: bool = True  # delete moves after each converged path
     # Merge moves as well: measured on paper_synthetic, helicopter and gaussian_hmm data
     # (benchmarks/search_moves.py) they never changed the outcome and cost 15-50 % more time.
@@ -364,12 +366,13 @@ class Engine:
     def _too_small(self, q, w=None, params=None) -> np.ndarray:
         """States to remove: N_k below shrink_threshold x the steps and, under a penalised
         criterion, every state with a block whose occupancy is below its support floor (as
-        many steps as free parameters: `criterion.unsupported`). One state always survives;
-        if it is itself below the floor, a warning gives the figures."""
+        many steps as twice the free parameters: `criterion.unsupported`); a threshold of 0
+        turns both off. One state always survives; if it is itself below the floor, a
+        warning gives the figures."""
         occ = self.occupancy(q)
         small = occ < self.opt.shrink_threshold * self.n_steps
         short = np.zeros_like(small)
-        if self.penalised and w is not None:
+        if self.penalised and w is not None and self.opt.shrink_threshold > 0:
             K = len(occ)
             dims = self.penalty_dims(K, params)
             for i, e in enumerate(self.p.emissions):  # a mixture's block holds its components
