@@ -19,6 +19,7 @@ import itertools
 import numpy as np
 import sympy as sp
 
+from ..engine.criterion import support_floor
 from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
@@ -214,6 +215,12 @@ class MixtureEmission(Emission):
         """(N, K) weights of the observed rows of an (n, T, K) array (a view if all are)."""
         return weights.reshape(-1, weights.shape[-1]) if self._all else weights[self.observed]
 
+    def support_dims(self, params: dict, K: int) -> np.ndarray:
+        """The count whose support floor a state's W_k must reach: its simplex, J_k - 1,
+        and one component's D_c. Each further component has its own floor (`solve`), so
+        a state is removed only when even its largest component is unsupported."""
+        return np.sum(params["active"] > 0, axis=1) - 1.0 + self.D
+
     def _scatter(self, kn: np.ndarray) -> np.ndarray:
         """(n, T, K) from per-row values (K, N), zero on steps not observed."""
         n, T = self.observed.shape
@@ -331,8 +338,10 @@ class MixtureEmission(Emission):
         occ, total = reduce("occupancy", source)
         if shrink > 0:
             within = occ / np.maximum(np.sum(occ * active, axis=1, keepdims=True), 1e-300)
+            # the support floor one level down (engine/criterion.py): a component needs a
+            # weighted occupancy of at least support_floor(its D free parameters)
             small = active & ((occ < shrink * max(total, 1e-300))
-                              | (within < self.min_weight))
+                              | (occ < support_floor(self.D)) | (within < self.min_weight))
             small[np.arange(K), np.argmax(np.where(active, occ, -1), axis=1)] = False
             if small.any():
                 active = active & ~small

@@ -11,12 +11,14 @@ kernel and data in shards on a cluster alike.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import FabdslWarning
 from .backend import EStep, Posterior, Weights, local_backend
-from .criterion import PenaltyTerm, fab_scales, penalty_from
+from .criterion import PenaltyTerm, fab_scales, penalty_from, shortfall, unsupported
 from .options import CRITERIA, INITS, KERNELS, FitOptions
 from .parts import pair_sums, renormalise
 from .problem import Problem
@@ -56,6 +58,7 @@ class Engine:
         self.n_steps = self.data.n_steps
         self.nested = any(e.nested for e in problem.emissions)
         self._fixed_w = None
+        self._warned_support = False  # the small-data warning is given once per fit
 
     @property
     def kernel(self) -> str:
@@ -278,11 +281,35 @@ class Engine:
         return PathState(state.states[keep], params, q, None, -np.inf, False, state.n_iter,
                          list(state.history))
 
-    def _too_small(self, q: Posterior) -> np.ndarray:
+    def _too_small(self, q: Posterior, w: Weights | None = None,
+                   params: dict | None = None) -> np.ndarray:
+        """States to remove: N_k below shrink_threshold x the steps and, under a penalised
+        criterion, every state with a block whose occupancy is below its support floor (as
+        many steps as twice the free parameters: `criterion.unsupported`); a threshold of 0
+        turns both off. One state always survives; if it is itself below the floor, a
+        warning gives the figures."""
         occ = q.occupancy
         small = occ < self.opt.shrink_threshold * self.n_steps
+        short = np.zeros_like(small)
+        if self.penalised and w is not None and self.opt.shrink_threshold > 0:
+            K = len(occ)
+            dims = self.penalty_dims(K, params)
+            if params is not None:  # a mixture's block holds its components
+                for i, e in enumerate(self.p.emissions):
+                    dims[i] = (dims[i][0], e.support_dims(params["emissions"][i], K))
+            block_occ = self.term_occupancies(q, w)  # also the next E-step's FAB slopes
+            short = unsupported([D for _, D in dims], block_occ)
+            small |= short
         if small.all():
-            small[np.argmax(occ)] = False
+            keep = int(np.argmax(occ))
+            small[keep] = False
+            if short[keep] and not self._warned_support:
+                self._warned_support = True
+                warnings.warn(
+                    f"data too small for the asymptotics of the criterion: "
+                    f"{'; '.join(shortfall(dims, block_occ, keep))} ({self.n_steps} steps); the "
+                    f"criterion of this lone state is not an asymptotic approximation",
+                    FabdslWarning, stacklevel=2)
         return small
 
     # ---- the iteration -------------------------------------------------------------------
@@ -297,7 +324,7 @@ class Engine:
                 self.estep_logs(state.states, state.params)
             res = self.estep(state.states, state.params, logs, w, state.q, self.penalised)
             if self.penalised:
-                small = self._too_small(res.q)
+                small = self._too_small(res.q, w, state.params)
                 if small.any():  # the survivors' share of this posterior is the new q-bar
                     state = self.restrict(state, np.flatnonzero(~small), res.q)
                     state.history.append({"event": "shrink", "n_states": state.K})

@@ -23,7 +23,9 @@ class FitOptions:
     seed: int = 0
     max_iter: int = 300
     tol: float = 1e-7
-    shrink_threshold: float = 1e-3  # states with N_k < threshold * (number of steps) are removed
+    # states with N_k < threshold * (number of steps) are removed, and states below the
+    # support floor (criterion.support_floor); 0 turns all shrinkage off
+    shrink_threshold: float = 1e-3
     moves: bool = True  # delete moves after each converged path
     # Merge moves as well: measured on paper_synthetic, helicopter and gaussian_hmm data
     # (benchmarks/search_moves.py) they never changed the outcome and cost 15-50 % more time.

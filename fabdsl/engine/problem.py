@@ -53,6 +53,12 @@ class Emission:
         """
         return np.full(K, float(self.n_free()))
 
+    def support_dims(self, params: dict, K: int) -> np.ndarray:
+        """(K,) the count whose support floor the state's occupancy must reach
+        (`fabdsl.engine.criterion.support_floor`): its penalised D, and for a mixture one
+        component's parameters besides."""
+        return self.state_dims(params, K)
+
     def log_density(self, params: dict, values: np.ndarray) -> np.ndarray:
         """(n, T, K) log-density at each step and state, 0 where not `observed`."""
         raise NotImplementedError
