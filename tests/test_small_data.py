@@ -83,13 +83,15 @@ def test_empty_state_adds_nothing_to_the_criterion():
     q3 = rng.dirichlet(np.ones(3), size=obs.shape)
     q4 = np.concatenate([q3, np.zeros(obs.shape + (1,))], axis=-1)  # state 4 holds nothing
     w = engine.unit_weights()
-    terms3 = engine.penalty_terms(3, w)
-    terms4 = engine.penalty_terms(4, w)
-    p3 = penalty_from(terms3, [t.occupancy(q3) for t in terms3])
-    p4 = penalty_from(terms4, [t.occupancy(q4) for t in terms4])
+    occ3 = engine.term_occupancies(engine.posterior(q3), w)
+    occ4 = engine.term_occupancies(engine.posterior(q4), w)
+    terms3 = [PenaltyTerm(label, D, None) for label, D in engine.penalty_dims(3)]
+    terms4 = [PenaltyTerm(label, D, None) for label, D in engine.penalty_dims(4)]
+    p3 = penalty_from(terms3, occ3)
+    p4 = penalty_from(terms4, occ4)
     assert np.isfinite(p4) and p4 >= 0
     # the empty state's blocks add 0; the others differ only by the rows' longer D (K - 1)
-    rows3 = terms3[-1].occupancy(q3)
+    rows3 = occ3[-1]
     expected = p3 + 0.5 * np.sum(np.log(rows3))  # each row's D goes from 2 to 3
     assert p4 == pytest.approx(expected)
 
@@ -140,8 +142,9 @@ def test_fic_at_ml_parameters_is_at_most_the_log_likelihood(K):
     states = np.arange(K)
     logs = engine.emission_logs(states, ml.params)
     w = engine.unit_weights()
-    q, stats, H, log_z = engine.estep(states, ml.params, logs, w, None, penalise=False)
-    fic = engine.criterion(states, q, w, H, stats, ml.params, logs)
+    res = engine.estep(states, ml.params, logs, w, None, penalise=False)
+    log_z = res.log_z
+    fic = engine.criterion(states, res.q, w, res.entropy, res.trans_stats, ml.params, logs)
     assert log_z == pytest.approx(ml.train_log_likelihood, rel=1e-6)
     assert fic <= log_z + 1e-9
 
