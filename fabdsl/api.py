@@ -235,6 +235,8 @@ def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
         params = read_result(params, what="parameters file")
     if n < 1 or T < 1:
         raise FabdslError(f"simulate needs n >= 1 and T >= 1, got n={n}, T={T}")
+    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+        raise FabdslError(f"seed must be an integer of at least 0, got {seed!r}")
     states, values = params_from_json(model, params, source)
     return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards)
 

@@ -129,9 +129,6 @@ def test_the_same_seed_gives_the_same_result(compiled, case):
     TALLY["same seed: handled cleanly"] += 1
 
 
-@pytest.mark.xfail(reason="issue 14 item 2 (the criterion's occupancy floor), owned by the "
-                          "criterion's engineer: FIC can exceed the log-likelihood on "
-                          "degenerate data until it lands", strict=False)
 @fuzz_settings(6)
 @given(case=datasets())
 def test_fic_is_at_most_the_log_likelihood(compiled, case):

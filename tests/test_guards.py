@@ -292,3 +292,13 @@ def test_plot_on_a_malformed_result_is_an_error(capsys, tmp_path, synthetic, dam
     good.unlink()
     err = fail_cleanly(capsys, tmp_path, ["plot", bad, "--out", tmp_path])
     assert "bad.json" in err or "no iteration history" in err
+
+
+def test_a_negative_seed_is_a_clear_error_in_the_api():
+    model = ROOT / "models" / "gaussian_hmm.py"
+    truth = ROOT / "examples" / "gaussian_hmm.truth.json"
+    with pytest.raises(FabdslError, match="seed must be an integer of at least 0"):
+        fd.simulate(model, truth, 2, 5, seed=-1)
+    data = fd.simulate(model, truth, 2, 5, seed=0)
+    with pytest.raises(FabdslError, match="seed must be an integer of at least 0"):
+        fd.fit(model, data, seed=-1, restarts=1)

@@ -55,6 +55,8 @@ class FitOptions:
                     and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer of at least 1, "
                                  f"got {getattr(self, name)!r}")
+        if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
+            raise ValueError(f"seed must be an integer of at least 0, got {self.seed!r}")
         for name in ("tol", "search_tol"):  # 0: always run max_iter iterations
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
