@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 TSTAMP := $(VENV)/.installed-test
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test test-all bench lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ demo: $(STAMP)
 test: $(TSTAMP)
 	$(BIN)/ruff check fabdsl models examples tests benchmarks
 	$(BIN)/python -m pytest -q
+
+# everything, the slow tests too (about 3 minutes more)
+test-all: $(TSTAMP)
+	$(BIN)/ruff check fabdsl models examples tests benchmarks
+	$(BIN)/python -m pytest -q -m ''
 
 # issue 4's speed and scale targets, one table (about 4 minutes; not part of `make test`)
 bench: $(TSTAMP)

@@ -73,6 +73,7 @@ def two_runs(tmp_path_factory):
     return tmp, run_child(tmp), run_child(tmp)
 
 
+@pytest.mark.slow  # two fresh processes compile the kernels: about 2 minutes
 def test_a_second_process_loads_instead_of_compiling(two_runs):
     _, first, second = two_runs
     assert all(e["misses"] == 1 and e["hits"] == 0 for e in first["entries"])
@@ -88,6 +89,7 @@ def test_the_fused_entries_are_kept_under_the_cache_dir(two_runs):
     assert compiled_module.parent == tmp / "numba" / "fabdsl"
 
 
+@pytest.mark.slow
 def test_corrupt_and_foreign_entries_are_compiled_again(two_runs, tmp_path):
     """A generated module with other content is written anew; a corrupt numba cache file
     (which numba raises on) is passed over: compiled again, the same bits."""

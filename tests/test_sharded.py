@@ -267,7 +267,10 @@ def test_dask_nested_families_equal_local_fit(client, tmp_path, case):
         path = LINEAR
         arrays = _linear_arrays(4)
     paths = [str(p) for p in _write_shards(arrays, tmp_path, 2)]
-    kwargs = dict(criterion="wfic", max_states=3, restarts=1, seed=3, max_iter=25)
+    # no moves (the in-process test checks them): each of a mixture's inner moves asks
+    # the cluster for its sums
+    kwargs = dict(criterion="wfic", max_states=3, restarts=1, seed=3, max_iter=15,
+                  moves=False)
     local = fd.fit(path, arrays, **kwargs)
     remote = fd.fit(path, paths, dask=client, **kwargs)
     assert remote.n_states == local.n_states
