@@ -28,7 +28,7 @@ import numpy as np
 
 from . import fb_compiled, init
 from .options import FitOptions
-from .parts import DataPart
+from .parts import DataPart, fused_emissions
 from .weights import combine_summaries
 
 # Below this many steps the numba compile of a generated kernel (5 to 8 s per family and
@@ -224,8 +224,7 @@ class Backend:
         self.parts = parts
         self.p = template
         self.kernel = kernel
-        # which emissions the fused pass evaluates: the one emission of a fusable model
-        self.fused = tuple(kernel == "fused" and i == 0 for i in range(len(template.emissions)))
+        self.fused = fused_emissions(kernel, len(template.emissions))
         check_capabilities(template, len(parts))
         facts = parts.gather(parts.run("facts"))
         if len({f["has_rewards"] for f in facts}) > 1:

@@ -39,6 +39,11 @@ class PartPosterior:
     passes: tuple | None = None
 
 
+def fused_emissions(kernel: str, n_emissions: int) -> tuple[bool, ...]:
+    """Which emissions the fused pass evaluates: the one emission of a fusable model."""
+    return tuple(kernel == "fused" and i == 0 for i in range(n_emissions))
+
+
 def _q(post) -> np.ndarray:
     return post.q if isinstance(post, PartPosterior) else post
 
@@ -66,7 +71,7 @@ class DataPart:
         self.kernel = kernel
         self.first_sequence = first_sequence
         self.mask = problem.mask
-        self.fused = tuple(kernel == "fused" and i == 0 for i in range(len(problem.emissions)))
+        self.fused = fused_emissions(kernel, len(problem.emissions))
         self._departs = None
 
     # ---- facts about the part ------------------------------------------------------------
