@@ -49,3 +49,41 @@ def test_search_with_merges_reaches_three_states_and_each_move_raises_fic():
     assert final.K == 3 and moves
     assert all(m["wfic_after"] > m["wfic_before"] for m in moves)
     assert final.wfic > state.wfic
+
+
+def test_inner_moves_run_out_before_state_moves_are_screened_again(monkeypatch):
+    """The order of `improve` on a scripted search: a state move whenever one helps;
+    otherwise inner moves until none helps, then the state moves once more; the search
+    ends where neither kind helps (and never screens inner moves twice on one state)."""
+    from types import SimpleNamespace
+
+    import fabdsl.engine.search as search
+
+    # criterion gains each kind of move offers, by the number of moves made so far
+    state_gains = {0: 5.0, 4: 2.0}  # a state move helps at the start and after 4 moves
+    inner_gains = {1: 1.0, 2: 1.0, 3: 1.0, 5: 1.0}
+    calls = []
+
+    def fake_state(wfic, made):
+        return SimpleNamespace(wfic=wfic, made=made, K=3, history=[])
+
+    def candidates(kind, gains):
+        def moves(engine, state):
+            calls.append((kind, state.made))
+            gain = gains.get(state.made)
+            return [] if gain is None else [(kind, fake_state(state.wfic + gain,
+                                                              state.made + 1))]
+        return moves
+
+    monkeypatch.setattr(search, "state_moves", candidates("state", state_gains))
+    monkeypatch.setattr(search, "inner_moves", candidates("inner", inner_gains))
+    monkeypatch.setattr(search, "_best_move", lambda runner, state, c: c[0] if c else None)
+    engine = SimpleNamespace(iterate=lambda state, *a, **k: state,
+                             opt=SimpleNamespace(max_iter=1))
+    final, accepted = search.improve(engine, fake_state(0.0, 0), runner=object())
+    assert [m["move"] for m in accepted] == ["state", "inner", "inner", "inner", "state",
+                                             "inner"]
+    assert final.wfic == 11.0
+    assert calls == [("state", 0), ("state", 1), ("inner", 1), ("inner", 2), ("inner", 3),
+                     ("inner", 4), ("state", 4), ("state", 5), ("inner", 5), ("inner", 6),
+                     ("state", 6)]

@@ -72,23 +72,40 @@ def improve(engine: Engine, state: PathState,
             runner: Runner | None = None) -> tuple[PathState, list]:
     """Greedy moves until no candidate raises the criterion.
 
-    State moves are tried first; moves inside states (mixture components) only when no
-    state move helps, so that the many inner candidates are not screened at every round.
+    State moves are tried first. Moves inside states (mixture components) come only when
+    no state move helps, and then run until none helps before the state moves are screened
+    again: a component move rarely decides whether a state should exist, and re-screening
+    every state after each one cost two thirds of the paper's mixture search. The search
+    ends, as before, where neither kind of move raises the criterion.
     """
     runner = runner or Runner(engine)
     accepted = []
-    while True:
-        moved = _best_move(runner, state, state_moves(engine, state))
-        if moved is None:
-            moved = _best_move(runner, state, inner_moves(engine, state))
-        if moved is None:
-            break
+
+    def accept(moved):
+        nonlocal state
         label, best = moved
         move = {"event": "move", "move": label, "wfic_before": state.wfic,
                 "wfic_after": best.wfic, "n_states": best.K}
         best.history.append(move)
         accepted.append(move)
         state = best
+
+    inner_done = False  # inner moves exhausted on the current state
+    while True:
+        moved = _best_move(runner, state, state_moves(engine, state))
+        if moved is not None:
+            accept(moved)
+            inner_done = False
+            continue
+        if inner_done:
+            break
+        inner_done = True
+        moved = _best_move(runner, state, inner_moves(engine, state))
+        if moved is None:
+            break
+        while moved is not None:
+            accept(moved)
+            moved = _best_move(runner, state, inner_moves(engine, state))
     if accepted:  # finalists stopped at the search tolerance: finish at the fit's
         state = engine.iterate(state, engine.opt.max_iter, tag="polish")
     return state, accepted
