@@ -292,6 +292,7 @@ def generated_pass(x: np.ndarray, lengths: np.ndarray, params: dict) -> tuple:
     declaration, its M-step from the pass's sums, and the preset as the start."""
     import fabdsl as fd
     from fabdsl.compiler import fused
+    from fabdsl.engine import fb_fused
 
     model = gaussian_model()
     bound = model.bind(fd.load_data({"observations": x, "lengths": lengths}, model))
@@ -306,9 +307,9 @@ def generated_pass(x: np.ndarray, lengths: np.ndarray, params: dict) -> tuple:
     def estep(p):
         pe = p["emissions"][0]
         centres = pe["loc"]  # any centre is exact; near the means, well conditioned
-        r = fused.fused_estep(fam, data, lengths, values, pe,
-                              bound.initial.log_probs(p["initial"]),
-                              p["transition"]["probs"], centres=centres)
+        r = fb_fused.fused_forward_backward(
+            data, lengths, log_p0=bound.initial.log_probs(p["initial"]),
+            A=p["transition"]["probs"], **fused.fused_kernel(fam, values, pe, centres))
         return float(r.log_z.sum()), (r, centres, p)
 
     def mstep_fn(out):

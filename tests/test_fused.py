@@ -49,6 +49,15 @@ class BesselWeighted(fd.Family):
         return -sp.log(scale) - x**2 / (2 * scale**2) + sp.log(sp.besseli(0, x))
 
 
+def fused_estep(fam, x, lengths, values, params, log_p0, A, index=None, *, centres=None,
+                **options):
+    """One fused pass of `fam`: the compiler's description (`fused_kernel`) run by the
+    engine's kernel, as the engine's E-step does."""
+    return fb_fused.fused_forward_backward(x, lengths, log_p0=log_p0, A=A, index=index,
+                                           **fused.fused_kernel(fam, values, params, centres),
+                                           **options)
+
+
 def compile_family(family, space):
     if space.dim is None:
         symbols = (sp.Symbol("o", real=True),)
@@ -183,7 +192,7 @@ def setup(name, seed, K=3, M=1, lengths=LENGTHS, tilt=False):
 def run_both(name, seed, return_q=True, **kw):
     fam, x, lengths, values, params, log_p0, A, index, log_term, depart_term, centres = \
         setup(name, seed, **kw)
-    got = fused.fused_estep(fam, x, lengths, values, params, log_p0, A, index, centres=centres,
+    got = fused_estep(fam, x, lengths, values, params, log_p0, A, index, centres=centres,
                             log_term=log_term, depart_term=depart_term, return_q=return_q)
     ref = reference(fam, x, lengths, values, params, log_p0, A, index, log_term, depart_term,
                     centres)
@@ -283,11 +292,11 @@ def test_all_missing_and_empty():
     """Sequences of length 0 only, and a sequence with every value missing."""
     fam, x, lengths, values, params, log_p0, A, index, *_ = setup("normal (gaussian_hmm.py)", 7)
     c = np.zeros((3, 1))
-    r = fused.fused_estep(fam, x, np.zeros(len(lengths), int), values, params, log_p0, A,
+    r = fused_estep(fam, x, np.zeros(len(lengths), int), values, params, log_p0, A,
                           centres=c)
     assert np.all(r.log_z == 0) and r.occupancy.sum() == 0 and r.counts.sum() == 0
     x[:] = np.nan
-    got = fused.fused_estep(fam, x, lengths, values, params, log_p0, A, centres=c,
+    got = fused_estep(fam, x, lengths, values, params, log_p0, A, centres=c,
                             return_q=True)
     ref = reference(fam, x, lengths, values, params, log_p0, A[:1], index * 0, np.zeros(3),
                     np.zeros(3), c)
@@ -313,7 +322,7 @@ def test_mstep_from_fused_sums_equals_fit(name):
     else:
         candidates = [None]
     for c in candidates:
-        got = fused.fused_estep(fam, x, lengths, values, params, log_p0, A, index, centres=c)
+        got = fused_estep(fam, x, lengths, values, params, log_p0, A, index, centres=c)
         if fam.mstep.centred:
             close(fused.weighted_means(fam, got, c), means)
         new = fused.closed_form_params(fam, got, values, c, params, em.floor)
@@ -364,10 +373,10 @@ def test_observed_mask_equals_missing_values():
     fam, x, lengths, values, params, log_p0, A, index, *_ = setup("poisson (user family)", 10)
     rng = np.random.default_rng(10)
     hide = rng.random(x.shape[:2]) < 0.3
-    a = fused.fused_estep(fam, x, lengths, values, params, log_p0, A, observed=~hide)
+    a = fused_estep(fam, x, lengths, values, params, log_p0, A, observed=~hide)
     y = x.copy()
     y[hide] = np.nan
-    b = fused.fused_estep(fam, y, lengths, values, params, log_p0, A)
+    b = fused_estep(fam, y, lengths, values, params, log_p0, A)
     for field in ("log_z", "occupancy", "observed_occupancy", "first", "counts", "stats"):
         close(getattr(a, field), getattr(b, field), rtol=1e-14)
 
@@ -378,7 +387,7 @@ def test_impossible_state_counts_zero_in_expected():
     fam, x, lengths, values, params, log_p0, A, index, _, _, centres = \
         setup("normal loc=s", 11)
     log_term = np.array([0.0, -np.inf, -0.5])
-    got = fused.fused_estep(fam, x, lengths, values, params, log_p0, A, log_term=log_term,
+    got = fused_estep(fam, x, lengths, values, params, log_p0, A, log_term=log_term,
                             return_q=True)
     ref = reference(fam, x, lengths, values, params, log_p0, A, index, np.zeros(3),
                     np.zeros(3), centres)

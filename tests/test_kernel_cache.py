@@ -36,8 +36,9 @@ K = 3
 values = bound.values[:K]
 params = {"loc": np.array([[-1.0], [0.0], [1.0]]), "scale": np.ones((K, 1))}
 A = np.full((K, K), 1 / K)
-r = fused.fused_estep(fam, bound.data.observations, lengths, values, params,
-                      np.log(np.full(K, 1 / K)), A, centres=params["loc"])
+r = fb_fused.fused_forward_backward(bound.data.observations, lengths,
+                                   log_p0=np.log(np.full(K, 1 / K)), A=A,
+                                   **fused.fused_kernel(fam, values, params, params["loc"]))
 q, log_z, counts = fb_compiled.forward_backward_indexed(
     rng.normal(size=(3, 40, K)), np.log(np.full(K, 1 / K)), A, None, lengths)
 

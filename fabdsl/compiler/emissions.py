@@ -2,39 +2,17 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..engine.fb_fused import FusedPass
 from ..engine.problem import Emission
 
 if TYPE_CHECKING:
     from .family import CompiledFamily
 
 CHUNK = 2**16  # rows of data per vectorised log-density evaluation
-
-
-@dataclass
-class FusedPass:
-    """What a fused pass leaves for the M-step and the criterion: the kernel's sums (a
-    `fabdsl.engine.fb_fused.FusedResult`) and the centres its statistics were taken at.
-
-    The sums of the parts of sharded data add up (`+`), the parts' passes having been
-    given the same centres."""
-
-    result: object
-    centres: np.ndarray | None
-
-    def without_posterior(self) -> FusedPass:
-        """The sums alone, small enough to travel: no posterior, log Z summed."""
-        r = self.result
-        return FusedPass(r._replace(q=None, log_z=np.array([np.sum(r.log_z)])), self.centres)
-
-    def __add__(self, other: FusedPass) -> FusedPass:
-        a, b = self.result, other.result
-        added = type(a)(*[None if x is None else x + y for x, y in zip(a, b, strict=True)])
-        return FusedPass(added, self.centres)
 
 
 def floor_of(spread: np.ndarray) -> np.ndarray:
@@ -140,16 +118,13 @@ class FamilyEmission(Emission):
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(total > 0, sums / np.where(total > 0, total, 1.0), 0.0)
 
-    def fused_pass(self, params, values, lengths, log_p0, A, index, log_term, depart_term,
-                   centres) -> tuple[np.ndarray, FusedPass]:
-        """One fused forward-backward at `params`, tilted by `log_term` (K,) on observed
-        steps and `depart_term` (K,) on steps that leave a state: (posterior, its sums)."""
-        from .fused import fused_estep
+    def fused_kernel(self, params, values, centres) -> dict:
+        """The fused pass's description at `params`: this column and its observed steps,
+        and the family's generated functions and coefficients (`fused.fused_kernel`)."""
+        from .fused import fused_kernel
 
-        result = fused_estep(self.fam, self.column, lengths, values, params, log_p0, A, index,
-                             centres=centres, log_term=log_term, depart_term=depart_term,
-                             observed=self.observed, return_q=True)
-        return result.q, FusedPass(result, centres)
+        return {"x": self.column, "observed": self.observed,
+                **fused_kernel(self.fam, values, params, centres)}
 
     def fused_partial(self, sums: FusedPass, name: str, *args):
         """The sum `solve` asks for by `name`, from the sums of a fused pass."""

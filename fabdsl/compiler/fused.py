@@ -22,8 +22,9 @@ is then a few multiply-adds: for a Normal ``c0 + c1 (x + c2)^2`` instead of a lo
 and a division per step and state, and special functions of the parameters alone
 (``loggamma(alpha)``) need no numba implementation.
 
-On top of the generated functions: `fused_estep` runs one pass for a family (coefficients
-built, kernel called); `closed_form_params` hands its sums to the family's own M-step
+On top of the generated functions: `fused_kernel` describes one pass for a family (its
+functions and coefficients) for the engine to run, the compiler calling no kernel;
+`closed_form_params` hands a pass's sums to the family's own M-step
 (``CompiledFamily.solve``) through `FusedSums`; `weighted_means` gives the centres for the
 next pass of a centred family.
 
@@ -427,21 +428,17 @@ def _parameter_free_part(fam, centred: bool) -> sp.Expr:
 # --- a whole E-step, and the M-step from its sums --------------------------------------------
 
 
-def fused_estep(fam, x: np.ndarray, lengths: np.ndarray, values: np.ndarray, params: dict,
-                log_p0: np.ndarray, A: np.ndarray, index: np.ndarray | None = None, *,
-                centres: np.ndarray | None = None, log_term: np.ndarray | None = None,
-                depart_term: np.ndarray | None = None, observed: np.ndarray | None = None,
-                pair_counts: bool = True, return_q: bool = False):
-    """One fused forward-backward pass of a family's emission, with its statistics.
+def fused_kernel(fam, values: np.ndarray, params: dict,
+                 centres: np.ndarray | None = None) -> dict:
+    """What the engine's fused pass needs of a family at one parameter set.
+
+    The compiler describes; the engine runs: the returned keywords go to
+    :func:`fabdsl.engine.fb_fused.fused_forward_backward` with the data and the chain.
 
     Parameters
     ----------
     fam : CompiledFamily
         The emission's family (see `fused_functions` for which can be fused).
-    x : (n, T, width) float
-        Its data column; NaN rows are missing.
-    lengths, log_p0, A, index, log_term, depart_term, observed, pair_counts, return_q
-        As for :func:`fabdsl.engine.fb_fused.fused_forward_backward`.
     values : (K,) float
         State values.
     params : dict
@@ -453,24 +450,20 @@ def fused_estep(fam, x: np.ndarray, lengths: np.ndarray, values: np.ndarray, par
 
     Returns
     -------
-    fabdsl.engine.fb_fused.FusedResult
-        ``stats[m]`` for m < ``n_mstep_stats`` is S_m of ``fam.mstep.S``, taken at
-        `centres` if centred; then (centred only) the weighted data sums.
+    dict
+        ``logpdf`` and ``coef``; with M-step statistics also ``stats``, ``stat_coef`` and
+        ``n_stats``: the pass's ``stats[m]`` for m < ``n_mstep_stats`` is then S_m of
+        ``fam.mstep.S``, taken at `centres` if centred, and (centred only) the weighted
+        data sums follow.
     """
-    from ..engine.fb_fused import fused_forward_backward
-
     fused = fused_functions(fam)
-    coef = fused.coefficients(fam, values, params)
-    kwargs = {}
+    kernel = {"logpdf": fused.logpdf, "coef": fused.coefficients(fam, values, params)}
     if fused.stats is not None:
         if fused.centred and centres is None:
             raise ValueError(f"{fam.where}: the statistics are centred; pass the centres")
-        kwargs = {"stats": fused.stats, "stat_coef": fused.stat_coefficients(values, centres),
-                  "n_stats": fused.n_stats}
-    return fused_forward_backward(x, lengths, fused.logpdf, coef, log_p0, A, index,
-                                  log_term=log_term, depart_term=depart_term,
-                                  observed=observed, pair_counts=pair_counts,
-                                  return_q=return_q, **kwargs)
+        kernel.update(stats=fused.stats, stat_coef=fused.stat_coefficients(values, centres),
+                      n_stats=fused.n_stats)
+    return kernel
 
 
 def weighted_means(fam, result, fallback: np.ndarray) -> np.ndarray:
@@ -496,7 +489,7 @@ class FusedSums:
     and weighted data sum, whose ratio is where the statistics are centred) and then
     "statistics" at those centres. The pass took its statistics at centres fixed before
     it, so "centres" returns sums whose ratio is those centres (any centre gives the exact
-    M-step; see `fused_estep`), and "statistics" checks that it is asked for them.
+    M-step; see `fused_kernel`), and "statistics" checks that it is asked for them.
     """
 
     def __init__(self, fam, result, centres: np.ndarray | None):
@@ -552,11 +545,11 @@ def closed_form_params(fam, result, values: np.ndarray, centres: np.ndarray | No
     fam : CompiledFamily
         A family with a closed-form M-step (or none: then ``{}``).
     result : FusedResult
-        Of `fused_estep` on this family.
+        Of a fused pass (`fused_kernel`) on this family.
     values : (K,) float
         State values.
     centres : (K, width) float or None
-        The centres passed to `fused_estep` (None if the statistics are not centred).
+        The centres passed to `fused_kernel` (None if the statistics are not centred).
     previous : dict
         The current parameters, kept where a state has no usable root.
     floor : float or (width,) float

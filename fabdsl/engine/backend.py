@@ -338,9 +338,10 @@ class Backend:
         return self._posterior(*self.parts.run_split("merge", [(h,) for h in q.parts],
                                                      k1, k2, keep))
 
-    def pair_sums(self, q: Posterior, logs: Logs):
-        per = list(zip(q.parts, logs.parts, strict=True))
-        return self.parts.total("pair_sums", per)
+    def pair_sums(self, q: Posterior, logs: Logs | None, states, params):
+        held = logs.parts if logs is not None else [None] * len(q.parts)
+        per = list(zip(q.parts, held, strict=True))
+        return self.parts.total("pair_sums", per, states, params)
 
     def posterior_of(self, q: np.ndarray) -> Posterior:
         """The posterior given as one (n, T, K) array, for data in one part here."""

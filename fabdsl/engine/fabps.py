@@ -386,10 +386,12 @@ class Engine:
         """q with state k2's mass given to k1, restricted to `keep` and renormalised."""
         return self.data.merge(q, k1, k2, keep)
 
-    def pair_gaps(self, q: Posterior, logs) -> np.ndarray:
+    def pair_gaps(self, state: PathState) -> np.ndarray:
         """(K, K) q-weighted mean |log f_k1 - log f_k2| over the steps either state uses
-        (upper triangle; inf elsewhere)."""
-        return gaps_from(*self.data.pair_sums(q, logs))
+        (upper triangle; inf elsewhere), f the emissions' exact densities at `state`'s
+        parameters (its E-step arrays reused where they are those)."""
+        return gaps_from(*self.data.pair_sums(state.q, state.logs, state.states,
+                                              state.params))
 
     def inner_moves(self, state: PathState) -> list[tuple[str, int, dict]]:
         """(label, emission, parameters) of the moves the emissions propose inside states

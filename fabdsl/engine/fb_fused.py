@@ -35,6 +35,7 @@ import inspect
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -208,6 +209,29 @@ def _vector(value, K: int, name: str) -> np.ndarray:
     return out
 
 
+@dataclass
+class FusedPass:
+    """What a fused pass leaves for the M-step and the criterion: the kernel's sums (a
+    `fabdsl.engine.fb_fused.FusedResult`) and the centres its statistics were taken at.
+
+    The sums of the parts of sharded data add up (`+`), the parts' passes having been
+    given the same centres."""
+
+    result: object
+    centres: np.ndarray | None
+
+    def without_posterior(self) -> FusedPass:
+        """The sums alone, small enough to travel: no posterior, log Z summed."""
+        r = self.result
+        return FusedPass(r._replace(q=None, log_z=np.array([np.sum(r.log_z)])), self.centres)
+
+    def __add__(self, other: FusedPass) -> FusedPass:
+        a, b = self.result, other.result
+        added = type(a)(*[None if x is None else x + y for x, y in zip(a, b, strict=True)])
+        return FusedPass(added, self.centres)
+
+
+
 def fused_forward_backward(
     x: np.ndarray,
     lengths: np.ndarray,
@@ -277,7 +301,8 @@ def fused_forward_backward(
     The functions are trusted to read only ``coef[:D, :width, k]``,
     ``stat_coef[:Ds, :width, k]`` and to write only ``out[:n_stats, :width, k]``: numba does
     not check bounds. The generated functions of
-    :func:`fabdsl.compiler.fused.fused_functions` and its ``fused_estep`` match them.
+    :func:`fabdsl.compiler.fused.fused_functions`, described by its ``fused_kernel``,
+    match them.
     """
     if not fb_driver.available():
         raise ImportError("fabdsl's fused forward-backward needs numba (pip install numba)")

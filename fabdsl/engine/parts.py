@@ -267,10 +267,15 @@ class DataPart:
         """The E-step of a part whose one emission is evaluated inside the fused pass."""
         e = self.p.emissions[0]
         tilt = {label: -scale for label, D, scale in terms if np.any(D > 0)}
+        from .fb_fused import FusedPass, fused_forward_backward
+
         A, index = self.p.transition.indexed(params["transition"], values)
-        q, fused = e.fused_pass(params["emissions"][0], values, self.p.lengths, log_p0, A,
-                                index, tilt.get(e.role), tilt.get("transition"), centres[0])
-        result = fused.result
+        kernel = e.fused_kernel(params["emissions"][0], values, centres[0])
+        result = fused_forward_backward(
+            lengths=self.p.lengths, log_p0=log_p0, A=A, index=index,
+            log_term=tilt.get(e.role), depart_term=tilt.get("transition"), return_q=True,
+            **kernel)
+        q, fused = result.q, FusedPass(result, centres[0])
         sums = {"dot": result.expected, "log_z": float(np.sum(result.log_z)),
                 "first": result.first, "counts": result.counts,
                 "passes": (fused.without_posterior(),)}
@@ -304,8 +309,15 @@ class DataPart:
         q = renormalise(np.ascontiguousarray(q[..., keep]), self.mask)
         return q, self._sums(q)
 
-    def pair_sums(self, q, logs):
-        return pair_sums(_q(q), [lg for lg in logs if lg is not None])
+    def pair_sums(self, q, logs, states, params):
+        """`pair_sums` of the emissions' exact log-densities at `params`: the E-step's
+        arrays `logs` where they are exact (a plain family's), evaluated here for a nested
+        family (whose E-step term holds inner FAB factors) or one a fused pass evaluated."""
+        values = self.p.values[states]
+        logs = logs if logs is not None else [None] * len(self.p.emissions)
+        exact = [lg if lg is not None and not e.nested else e.log_density(pe, values)
+                 for e, pe, lg in zip(self.p.emissions, params["emissions"], logs, strict=True)]
+        return pair_sums(_q(q), exact)
 
     def posterior_array(self, q) -> np.ndarray:
         return _q(q)

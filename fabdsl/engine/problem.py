@@ -26,7 +26,7 @@ class Emission:
       `column_spread` and `scale_floor` give the floor of its scales. A family whose
       M-step is not such a sum (``distributable`` False) is refused, with the reason.
     A family the fused kernel can run (optional): `fusable`, `fused_centres`,
-      `fused_pass`, `fused_partial`, `fused_expected`.
+      `fused_kernel`, `fused_partial`, `fused_expected`.
     A family with a latent variable inside each state (a mixture's component, spec §4b)
       sets ``nested = True``: the engine then tilts, bounds and penalises that inner
       latent through `estep_log_density`, `bound_log_density` and `inner_penalty`, and
@@ -99,7 +99,7 @@ class Emission:
 
     # ---- the fused kernel (optional) -----------------------------------------------------
     def fusable(self) -> bool:
-        """Whether `fused_pass` can run the E-step with the log-density inside it."""
+        """Whether `fused_kernel` can describe an E-step with the log-density inside it."""
         return False
 
     def fused_centres(self, previous, reduce, K: int):
@@ -108,13 +108,13 @@ class Emission:
         previous posterior, or ``reduce("centres")`` over that posterior."""
         raise NotImplementedError
 
-    def fused_pass(self, params, values, lengths, log_p0, A, index, log_term, depart_term,
-                   centres):
-        """Forward-backward with the log-density evaluated inside the pass, tilted by
-        `log_term` (K,) on observed steps and `depart_term` (K,) on steps that leave a
-        state: (q, sums). The sums (log Z, sum q log e, the first steps', the transition
-        counts and the M-step's statistics) add up over parts and leave the posterior
-        behind with ``sums.without_posterior()``."""
+    def fused_kernel(self, params, values, centres) -> dict:
+        """The description of a fused pass at `params`, which the engine runs: the keywords
+        of `fb_fused.fused_forward_backward` that belong to the emission (``x``, its data
+        column; ``observed``; ``logpdf`` and ``coef``; with M-step statistics ``stats``,
+        ``stat_coef`` and ``n_stats``). The pass's sums (`fb_fused.FusedPass`: log Z,
+        sum q log e, the first steps', the transition counts and the statistics) add up
+        over parts."""
         raise NotImplementedError
 
     def fused_partial(self, sums, name: str, *args):

@@ -182,9 +182,7 @@ def merge(engine: Engine, state: PathState, k1: int, k2: int) -> PathState:
 
 def closest_pairs(engine: Engine, state: PathState, m: int) -> list[tuple[int, int]]:
     """The m state pairs whose emission log-densities differ least where either is used."""
-    logs = (state.logs if state.logs is not None and engine.kernel != "fused"
-            else engine.emission_logs(state.states, state.params))
-    gaps = engine.pair_gaps(state.q, logs)
+    gaps = engine.pair_gaps(state)
     scores = sorted((gaps[k1, k2], k1, k2)
                     for k1, k2 in itertools.combinations(range(state.K), 2))
     return [(k1, k2) for _, k1, k2 in scores[:m]]
