@@ -33,6 +33,7 @@ test-all: $(TSTAMP)
 
 # issue 4's speed and scale targets, one table (about 4 minutes; not part of `make test`)
 bench: $(TSTAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python benchmarks/targets.py
 
 clean:

@@ -19,6 +19,8 @@
 6. The paper's POMDP (an observation and a policy) costs at most 1.5 times the Gaussian
    HMM per iteration on one sequence of 10^6 steps, K = 8 (`policy_vs_hmm`).
 7. The paper's mixture setting (J <= 5) in under 3 s per fit, on 3 seeds.
+8. Issue 11's: the EM iteration at most 1/7 of hmmlearn's and ahead of dynamax (JAX on the
+   CPU, one XLA thread, jitted: the `bench` extra), same data and start, alternating.
 
 The Dask target (a fit on a LocalCluster equals the local fit to 1e-10) is a test:
 ``tests/test_sharded.py`` in ``make test``; ``benchmarks/dask_shards.py`` times it.
@@ -58,16 +60,23 @@ def iteration_ratio(n: int, T: int, repeats: int) -> dict:
     params = vb.preset()
     path = vb.HmmlearnPath("scaling", x, lengths)
     one = vb.engine_runner(x, lengths, params, fused=None)
-    theirs, ours = [], []
+    try:  # the optional peer (the `bench` extra)
+        dyn = vb.DynamaxPath(x, lengths)
+        dyn.iteration_seconds(params, 1)  # compiles
+    except ImportError:
+        dyn = None
+    theirs, ours, jax_times = [], [], []
     for _ in range(repeats):
         theirs.append(vb.measure(path.estep, path.mstep, params, 1, budget=60.0))
         ours.append(one())
+        if dyn is not None:
+            jax_times.append(dyn.iteration_seconds(params, 1))
     ref = [r["iter"] for r in theirs]
     mine = [r["iter"] for r in ours]
     agree = abs(ours[0]["ll"] - theirs[0]["ll"]) <= 1e-8 * abs(theirs[0]["ll"])
     return {"hmmlearn": min(ref), "fabdsl": min(mine), "fused": ours[0]["fused"],
             "ratio": min(mine) / min(ref), "median_ratio": np.median(mine) / np.median(ref),
-            "agree": agree}
+            "dynamax": min(jax_times) if jax_times else None, "agree": agree}
 
 
 def policy_vs_hmm(T: int, repeats: int) -> dict:
@@ -118,6 +127,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     blas = vb.limit_blas(1)
+    vb.one_xla_thread()
     from fabdsl.engine import fb_compiled
 
     if not fb_compiled.available():
@@ -134,6 +144,15 @@ def main() -> None:
                      f"{args.repeats}): {r['ratio']:.3f} (medians: {r['median_ratio']:.3f})"
                      + ("" if r["agree"] else "; log-likelihoods DISAGREE"),
                      r["ratio"] <= 1 / 3 and r["agree"]))
+        if r["dynamax"] is None:
+            rows.append((f"EM iteration <= 1/7 of hmmlearn scaling and ahead of dynamax, {n} x "
+                         f"{T}", "dynamax not installed (pip install -e '.[bench]')", False))
+        else:
+            rows.append((f"EM iteration <= 1/7 of hmmlearn scaling and ahead of dynamax, {n} x "
+                         f"{T}", f"{r['fabdsl']:.4f} s vs dynamax {r['dynamax']:.4f} s "
+                         f"(jit, 1 XLA thread): {r['fabdsl'] / r['dynamax']:.3f}; vs hmmlearn "
+                         f"{r['ratio']:.3f}",
+                         r["ratio"] <= 1 / 7 and r["fabdsl"] < r["dynamax"] and r["agree"]))
 
     r = policy_vs_hmm(1_000_000, args.repeats)
     rows.append(("paper_synthetic iteration <= 1.5 x the Gaussian HMM's, 1 x 10^6, K = 8",

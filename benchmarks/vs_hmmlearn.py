@@ -186,6 +186,86 @@ def measure(estep: Callable, mstep_fn: Callable, params: dict, repeats: int,
             "runs": len(e_times), "ll": float(ll), "params": new}
 
 
+class DynamaxPath:
+    """dynamax's `DiagonalGaussianHMM` (JAX on the CPU, one XLA thread, as hmmlearn has one
+    core): the jitted E-step alone, and the body of `fit_em`'s loop (E-step over the batch,
+    then `m_step`), jitted once and timed per call.
+
+    dynamax's M-step is a MAP step under its default priors (not hmmlearn's), so its
+    parameters are not compared; its log-likelihood at the preset is."""
+
+    def __init__(self, x: np.ndarray, lengths: np.ndarray):
+        import jax
+        import jax.numpy as jnp
+        from dynamax.hidden_markov_model import DiagonalGaussianHMM
+
+        if len(set(lengths.tolist())) != 1:
+            raise ValueError("dynamax takes sequences of one length")
+        jax.config.update("jax_enable_x64", True)
+        self.jax, self.jnp = jax, jnp
+        hmm = self.hmm = DiagonalGaussianHMM(K, 1)
+        y = jnp.asarray(x[..., None])  # (batch, T, 1), as fit_em makes it
+        _, props = hmm.initialize(jax.random.PRNGKey(0))
+
+        def estep(params):
+            return jax.vmap(lambda seq: hmm.e_step(params, seq))(y)
+
+        def em_step(params, m_state):  # fit_em's em_step
+            stats, lls = estep(params)
+            params, m_state = hmm.m_step(params, props, stats, m_state)
+            return params, m_state, lls.sum()
+
+        self._estep = jax.jit(estep)
+        self._em = jax.jit(em_step)
+        self._m_state = lambda params: hmm.initialize_m_step_state(params, props)
+
+    def params(self, p: dict):
+        jnp = self.jnp
+        params, _ = self.hmm.initialize(
+            self.jax.random.PRNGKey(0), initial_probs=jnp.asarray(p["p0"]),
+            transition_matrix=jnp.asarray(p["A"]),
+            emission_means=jnp.asarray(p["means"][:, None]),
+            emission_scale_diags=jnp.asarray(p["sds"][:, None]))
+        return params
+
+    def _timed(self, fn, repeats: int):
+        out = fn()  # compiles
+        self.jax.block_until_ready(out)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = fn()
+            self.jax.block_until_ready(out)
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times)), out
+
+    def estep_seconds(self, p: dict, repeats: int) -> tuple[float, float]:
+        """(median seconds of the jitted E-step, the log-likelihood at `p`)."""
+        params = self.params(p)
+        seconds, (_, lls) = self._timed(lambda: self._estep(params), repeats)
+        return seconds, float(np.sum(np.asarray(lls)))
+
+    def iteration_seconds(self, p: dict, repeats: int) -> float:
+        params = self.params(p)
+        m_state = self._m_state(params)
+        seconds, _ = self._timed(lambda: self._em(params, m_state), repeats)
+        return seconds
+
+
+def dynamax_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int) -> dict | None:
+    """The dynamax row, or None (with a note) when dynamax is not installed: it is an
+    optional benchmark dependency (the `bench` extra)."""
+    try:
+        path = DynamaxPath(x, lengths)
+    except ImportError:
+        print("dynamax not installed (pip install -e '.[bench]'): no dynamax row")
+        return None
+    estep, ll = path.estep_seconds(params, repeats)
+    it = path.iteration_seconds(params, repeats)
+    return {"path": "dynamax (jit, 1 thread)", "estep": estep, "iter": it, "runs": repeats,
+            "ll": ll, "params": None}
+
+
 def warm_up() -> float:
     """Compile (or load from numba's cache) the indexed kernel; seconds taken."""
     t0 = time.perf_counter()
@@ -213,6 +293,9 @@ def run_case(n: int, T: int, repeats: int, budget: float) -> list[dict]:
     rows.append(engine_row(x, lengths, params, repeats, budget))
     rows.append(generated_row(x, lengths, params, repeats, budget))
     rows.append(engine_row(x, lengths, params, repeats, budget, fused=True))
+    dyn = dynamax_row(x, lengths, params, repeats)
+    if dyn is not None:
+        rows.append(dyn)
     return rows
 
 
@@ -336,6 +419,10 @@ def generated_row(x: np.ndarray, lengths: np.ndarray, params: dict, repeats: int
     return {"path": "fabdsl generated fused", **r}
 
 
+def params_gap(a: dict, b: dict) -> float:
+    return max(float(np.max(np.abs(a[k] - b[k]))) for k in ("p0", "A", "means", "sds"))
+
+
 def print_case(n: int, T: int, rows: list[dict]) -> bool:
     ref = rows[0]
     print(f"\n{n} x {T} (K = {K}, 1-D, {n * T} steps)")
@@ -347,12 +434,11 @@ def print_case(n: int, T: int, rows: list[dict]) -> bool:
     ok = True
     for r in rows:
         rel = abs(r["ll"] - ref["ll"]) / abs(ref["ll"])
-        pdiff = max(float(np.max(np.abs(r["params"][k] - ref["params"][k])))
-                    for k in ("p0", "A", "means", "sds"))
+        pdiff = "n/a" if r["params"] is None else f"{params_gap(r['params'], ref['params']):.1e}"
         ok &= rel <= 1e-8
         print(f"{r['path']:<22} {r['estep']:9.4f} {r['iter']:10.4f} "
               f"{r['estep'] / ref['estep']:9.3f} {r['iter'] / ref['iter']:12.3f} "
-              f"{1e9 * r['iter'] / (n * T):8.0f} {r['runs']:4d} {rel:15.1e} {pdiff:11.1e}")
+              f"{1e9 * r['iter'] / (n * T):8.0f} {r['runs']:4d} {rel:15.1e} {pdiff:>11}")
     print(f"log-likelihood {ref['ll']:.10g}; all paths within 1e-8 relative: "
           f"{'yes' if ok else 'NO'}")
     return ok
@@ -415,6 +501,12 @@ def run_memory(steps: int) -> None:
           f"{r['peak_rss_mib']:9.0f}" + ("" if r["peak_reset"] else "  (peak since start)"))
 
 
+def one_xla_thread() -> None:
+    """dynamax on one core, like hmmlearn: XLA's CPU threads off (before jax is imported)."""
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
+                                       "intra_op_parallelism_threads=1")
+
+
 def limit_blas(threads: int) -> str:
     """Limit BLAS to `threads` threads for the rest of the process; what was done."""
     if threads <= 0:
@@ -455,6 +547,7 @@ def main() -> None:
     parser.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     blas = limit_blas(args.blas_threads)
+    one_xla_thread()
     if args.memory_child is not None:
         memory_child(args.memory_child)
         return
