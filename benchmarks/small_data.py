@@ -164,13 +164,15 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 200, 500, 1000, 2000])
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--datasets", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="data sets first-seed .. datasets - 1 (to finish a run in pieces)")
     ap.add_argument("--restarts", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None,
                     help="append every data set's record (JSON lines)")
     args = ap.parse_args(argv)
     # data set by data set over all cells, so that an interrupted run covers every cell
-    cells = [(kind, nT, seed, args.restarts) for seed in range(args.datasets)
+    cells = [(kind, nT, seed, args.restarts) for seed in range(args.first_seed, args.datasets)
              for nT in args.sizes for kind in args.models]
     t0 = time.perf_counter()
     def report(row):  # one line per data set on stderr, as it finishes
