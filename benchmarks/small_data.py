@@ -76,9 +76,14 @@ def fabdsl_fit(kind: str, data: dict, criterion: str, restarts: int, seed: int) 
         warnings.simplefilter("ignore")
         res = fd.fit(str(MODELS[kind]), data, criterion=criterion, max_states=K_MAX,
                      restarts=restarts, seed=seed)
+    from fabdsl.baselines import n_parameters
+
     occ = np.array([s["occupancy"] for s in res.to_dict()["states"]])
-    return {"K": res.n_states, "occupancy": occ.tolist(),
-            "min_occupancy_over_floor": float(occ.min() / state_floor(res.model, res.n_states))}
+    D = n_parameters(res.model, res.states, res.params)
+    return {"K": res.n_states, "values": res.state_values.tolist(), "occupancy": occ.tolist(),
+            "min_occupancy_over_floor": float(occ.min() / state_floor(res.model, res.n_states)),
+            # BIC of the selected model itself: FIC's and BIC's choices on one scale
+            "bic": res.train_log_likelihood - 0.5 * D * np.log(res.data_info["n_steps"])}
 
 
 def state_floor(compiled, K: int) -> float:
@@ -140,7 +145,8 @@ def run_cell(kind: str, nT: int, seed: int, restarts: int) -> dict:
 
 def table(rows: list[dict], sizes: list[int], datasets: int) -> str:
     """Markdown: correct K out of `datasets` per method and cell, with the K selected."""
-    lines = ["| model | n·T | fabdsl FIC | fabdsl BIC | hmmlearn BIC |", "|---|---|---|---|---|"]
+    lines = ["| model | n·T | fabdsl FIC | fabdsl BIC | hmmlearn BIC | BIC prefers FIC's model |",
+             "|---|---|---|---|---|---|"]
     for kind in MODELS:
         for nT in sizes:
             cell = [r for r in rows if r["model"] == kind and r["nT"] == nT]
@@ -155,6 +161,11 @@ def table(rows: list[dict], sizes: list[int], datasets: int) -> str:
                 wrong = sorted(k for k in ks if k != K_TRUE)
                 parts.append(f"{sum(k == K_TRUE for k in ks)}/{len(ks)}"
                              + (f" (K = {', '.join(map(str, wrong))})" if wrong else ""))
+            # where FIC and BIC disagree: how often BIC itself scores FIC's model higher
+            # (BIC's grid fits the values 1..K only; FIC's search keeps any subset)
+            split = [r for r in cell if r["fic"]["K"] != r["bic"]["K"] and "bic" in r["fic"]]
+            parts.append(f"{sum(r['fic']['bic'] > r['bic']['bic'] for r in split)}/{len(split)}"
+                         if split else "—")
             lines.append(f"| {kind} | {nT} | " + " | ".join(parts) + " |")
     return "\n".join(lines)
 
