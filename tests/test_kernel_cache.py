@@ -83,6 +83,7 @@ def test_a_second_process_loads_instead_of_compiling(two_runs):
     assert second["fused"] == first["fused"] and second["compiled"] == first["compiled"]
 
 
+@pytest.mark.slow  # the same two fresh processes
 def test_the_fused_entries_are_kept_under_the_cache_dir(two_runs):
     tmp, first, _ = two_runs
     fused_module, compiled_module = map(Path, first["modules"])

@@ -53,10 +53,17 @@ def test_cli_jobs_and_kernel(tmp_path):
     import subprocess
     import sys
 
+    # 40 of the demo's sequences: the CLI's paths are under test, not the fit's size
+    data = tmp_path / "data.npz"
+    with np.load(DATA) as full:
+        np.savez(data, observations=full["observations"][:40], actions=full["actions"][:40])
+    outs = tmp_path / "out"
+    outs.mkdir()
+
     def run(*flags):
-        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}.json"
+        out = outs / f"r{len(list(outs.iterdir()))}.json"
         subprocess.run([sys.executable, "-m", "fabdsl", "fit", str(ROOT / "models" /
-                        "paper_synthetic.py"), str(DATA), "--restarts", "2", "--quiet",
+                        "paper_synthetic.py"), str(data), "--restarts", "2", "--quiet",
                         "--out", str(out), *flags], check=True, cwd=ROOT)
         return json.loads(out.read_text())
 
