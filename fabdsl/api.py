@@ -42,19 +42,41 @@ def load_model(path_or_model: str | Path | Model) -> CompiledModel:
 def load_data(path_or_arrays, model) -> Dataset:
     """Read a data file (or a dict of arrays) and validate it against the model.
 
-    A list of files is a data set in shards: each is validated (errors name the file)
-    and their sequences are taken in order."""
+    Parameters
+    ----------
+    path_or_arrays
+        A data file path (.npz); a list of paths, a data set in shards (each is validated,
+        errors name the file, and their sequences are taken in order); a dict of arrays
+        with the data file's keys; a `Dataset` (returned as it is); or `fd.Sequences`.
+    model
+        A model file path, an `fd.Model` or a compiled model.
+
+    Returns
+    -------
+    Dataset
+        The sequences padded to the longest, with their lengths.
+    """
     model = load_model(model)
     if isinstance(path_or_arrays, Dataset):
         return path_or_arrays
+    if hasattr(path_or_arrays, "dataset") and isinstance(path_or_arrays.dataset, Dataset):
+        return path_or_arrays.dataset  # fd.Sequences
     if isinstance(path_or_arrays, dict):
         return dataset_from_arrays(model, path_or_arrays)
+    if isinstance(path_or_arrays, np.ndarray):
+        raise FabdslError(
+            f"data given as a numpy array of shape {path_or_arrays.shape}; give a dict of "
+            f"arrays such as {{'observations': array}} (with 'actions', 'lengths', ... as "
+            f"the model needs: docs/file-formats.md), a data file path or a Dataset")
     if isinstance(path_or_arrays, (list, tuple)):
         paths = _shard_paths(path_or_arrays)
         if len(paths) == 1:
             return _load_data(paths[0], model)
         parts = [_load_data(p, model) for p in paths]
         return concatenate(parts, f"data files {', '.join(map(str, paths))}")
+    if not isinstance(path_or_arrays, (str, Path)):
+        raise FabdslError(f"data must be a data file path, a list of them, a dict of arrays "
+                          f"or a Dataset, got {type(path_or_arrays).__name__}")
     return _load_data(path_or_arrays, model)
 
 
@@ -241,44 +263,5 @@ def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
     return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards)
 
 
-class FABPS:
-    """Estimator-style interface (scikit-learn conventions): ``FABPS(model).fit(data)``.
-
-    Fitted attributes end with an underscore: ``n_states_``, ``wfic_``, ``history_``,
-    ``parameters_``, ``result_``.
-    """
-
-    def __init__(self, model, criterion: str = "wfic", max_states: int | None = None,
-                 restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-                 moves: bool = True, **options):
-        self.model = model
-        self.criterion = criterion
-        self.max_states = max_states
-        self.restarts = restarts
-        self.seed = seed
-        self.max_iter = max_iter
-        self.tol = tol
-        self.moves = moves
-        self.options = options
-
-    def fit(self, data, progress: Callable | None = None) -> FABPS:
-        """Fit on `data` (a path, a dict of arrays or a `Dataset`); returns self."""
-        result = fit(self.model, data, criterion=self.criterion, max_states=self.max_states,
-                     restarts=self.restarts, seed=self.seed, max_iter=self.max_iter,
-                     tol=self.tol, moves=self.moves, progress=progress, **self.options)
-        self.result_ = result
-        self.n_states_ = result.n_states
-        self.wfic_ = result.wfic
-        self.history_ = result.history
-        self.parameters_ = result.parameters()
-        return self
-
-    def _fitted(self) -> FitResult:
-        if not hasattr(self, "result_"):
-            raise FabdslError("This FABPS instance is not fitted yet; call fit(data) first")
-        return self.result_
-
-    def score(self, data) -> float:
-        """Observed-data log-likelihood of `data` under the fitted model."""
-        result = self._fitted()
-        return result.log_likelihood(load_data(data, result.model))
+# the estimator lives in its own module; `fabdsl.api.FABPS` stays its name here too
+from .estimator import FABPS  # noqa: E402, F401  (imports this module: last)

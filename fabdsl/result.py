@@ -92,6 +92,65 @@ class FitResult:
             data = load_data(data, self.model)
         return model_log_likelihood(self.model, data, self.states, self.params)
 
+    # ---- inference with the fitted parameters (fabdsl.inference: no FAB factors) ----------
+    def decoder(self):
+        """A `fabdsl.inference.Decoder` with this fit's parameters."""
+        from .inference import Decoder
+
+        return Decoder(self)
+
+    def filter(self, data) -> np.ndarray:
+        """Filtered posteriors p(s_t | data up to t) on `data` (a path, dict or
+        `Dataset`): (n, T, K), zero past each length. Plain HMM/POMDP inference with the
+        fitted parameters, no FAB factors (`fabdsl.inference.Decoder.filter`)."""
+        return self.decoder().filter(data)
+
+    def smooth(self, data) -> np.ndarray:
+        """Smoothed posteriors p(s_t | the whole sequence) on `data`: (n, T, K), zero past
+        each length (`fabdsl.inference.Decoder.smooth`)."""
+        return self.decoder().smooth(data)
+
+    def viterbi(self, data) -> tuple[np.ndarray, np.ndarray]:
+        """The MAP state path of each sequence of `data` and its log-probability: path
+        (n, T) of 0-based indices into `state_values` (-1 past a length), log p(path,
+        data) (n,) (`fabdsl.inference.Decoder.viterbi`)."""
+        return self.decoder().viterbi(data)
+
+    def score_samples(self, data) -> np.ndarray:
+        """log p(data) of each sequence of `data`: (n,), summing to
+        ``log_likelihood(data)`` (`fabdsl.inference.Decoder.score_samples`)."""
+        return self.decoder().score_samples(data)
+
+    def decode(self, data):
+        """Filter, smoother, Viterbi path and scores of `data` at once: a
+        `fabdsl.inference.Decoding` (what ``fabdsl decode`` writes)."""
+        return self.decoder().decode(data)
+
+    def predict_action(self, data):
+        """The deployed agent's next-action distribution at every step of `data`: a
+        `fabdsl.inference.ActionForecast` (`fabdsl.inference.Decoder.predict_action`)."""
+        return self.decoder().predict_action(data)
+
+    def sample(self, n: int, T: int, seed: int = 0) -> dict:
+        """Simulate `n` sequences of `T` steps from the fitted model (seeded by `seed`):
+        the data file's arrays, ``states`` as indices into `state_values`."""
+        return self.decoder().sample(n, T, seed)
+
+    # ---- pickling: the model travels as its source, never as generated functions -----------
+    def __getstate__(self) -> dict:
+        from .persist import model_reference
+
+        state = dict(self.__dict__)
+        state["model"] = model_reference(self.model)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        from .persist import rebuild_model
+
+        state = dict(state)
+        state["model"] = rebuild_model(state["model"])
+        self.__dict__.update(state)
+
     def parameters(self) -> dict:
         """`states`, `transition` and `initial` as in the result file."""
         return params_to_json(self.model, self.states, self.params, self.occupancy)

@@ -1,0 +1,126 @@
+"""Keeping a fit: a result rebuilt from its JSON, and pickles that carry a model as its source.
+
+A compiled model holds functions that sympy and numba generated (``_lambdifygenerated``),
+which pickle cannot carry. A pickled `FitResult` (or `fabdsl.FABPS`) therefore holds a
+*reference* to its model instead: the model file's text with its SHA-256, from which
+unpickling compiles the model again (once per process and text) and checks the hash. A
+model built in Python rather than read from a file has no text; its reference is the
+`fd.Model` declaration itself, which pickles when everything it holds does (a user
+family defined in ``__main__`` does not, for example).
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FabdslError
+
+_REBUILT: dict[str, object] = {}  # source hash -> compiled model, in this process
+_lock = threading.Lock()
+
+
+def model_reference(model) -> tuple:
+    """What a pickle holds in place of a compiled model (see the module's notes)."""
+    from .compiler.model import CompiledModel
+
+    if not isinstance(model, CompiledModel):
+        return ("object", model)  # a path or a declaration: pickled as it is
+    if model.source is not None:
+        return ("source", model.source, model.where, model.source_hash)
+    return ("declaration", model.declaration, model.where)
+
+
+def rebuild_model(reference):
+    """The compiled model of a `model_reference` (compiled once per process and text)."""
+    if not isinstance(reference, tuple):  # a pickle from before references: as it was
+        return reference
+    kind = reference[0]
+    if kind == "object":
+        return reference[1]
+    if kind == "declaration":
+        from .compiler.model import compile_model
+
+        return compile_model(reference[1], where=reference[2])
+    _, source, where, digest = reference
+    with _lock:
+        if digest not in _REBUILT:
+            from .io.modelfile import load_model_source
+
+            compiled = load_model_source(source, where)
+            if compiled.source_hash != digest:
+                raise FabdslError(f"{where}: the model rebuilt from the pickle's source has "
+                                  f"hash {compiled.source_hash[:12]}, not the recorded "
+                                  f"{digest[:12]}")
+            _REBUILT[digest] = compiled
+        return _REBUILT[digest]
+
+
+def load_result(path_or_dict, model):
+    """A `FitResult` from a result file (or its JSON object), for the model it was fitted
+    with.
+
+    The result does everything a fresh one does (`summary`, `save`, `log_likelihood`,
+    `filter`, `smooth`, `viterbi`, `score_samples`, `predict_action`, `sample`, agents and
+    evaluation) except give the training posterior: its ``q`` is None.
+
+    Parameters
+    ----------
+    path_or_dict
+        The path of a result file written by ``fabdsl fit --out`` or `FitResult.save`, or
+        the object `FitResult.to_dict` returns.
+    model
+        The model it was fitted with: a model file path, an `fd.Model` or a compiled
+        model. Another model is an error, another version of the same model (its source
+        hash differs) a warning.
+
+    Returns
+    -------
+    FitResult
+    """
+    from .agent import _check_fitted_with
+    from .api import load_model
+    from .io.params import params_from_json
+    from .result import FitResult, read_result
+
+    if isinstance(path_or_dict, (str, Path)):
+        label = f"result file {path_or_dict}"
+        obj = read_result(path_or_dict)
+    elif isinstance(path_or_dict, dict):
+        label, obj = "result", path_or_dict
+        if "states" not in obj:
+            raise FabdslError("result: expected a result file's object, with 'states'")
+    else:
+        raise FabdslError(f"load_result needs a result file path or its dict, got "
+                          f"{type(path_or_dict).__name__}")
+    missing = [k for k in ("wfic", "log_likelihood", "criterion") if k not in obj]
+    if missing:
+        raise FabdslError(
+            f"{label} is not a result file (no {', '.join(map(repr, missing))}); for a "
+            f"parameter file use fd.Decoder(model, path), which decodes with its parameters")
+    compiled = load_model(model)
+    _check_fitted_with(compiled, obj, label, "result")
+    states, params = params_from_json(compiled, obj, label)
+    rows = obj["states"]
+    occupancy = np.array([float(r.get("occupancy", np.nan)) for r in rows])
+    history = obj.get("history", [])
+    try:
+        return FitResult(
+            model=compiled, criterion=obj["criterion"], seed=int(obj.get("seed", 0)),
+            options=dict(obj.get("options", {})), states=states, params=params, q=None,
+            wfic=_number(obj["wfic"]), converged=bool(obj.get("converged", True)),
+            n_iter=int(obj.get("n_iter", len(history))), history=history,
+            events=obj.get("events", []), restarts=obj.get("restarts", []),
+            train_log_likelihood=_number(obj["log_likelihood"]),
+            seconds=float(obj.get("seconds") or 0.0), weights=obj.get("weights", {}),
+            data_info=obj.get("data", {"source": "?", "n_sequences": 0, "n_steps": 0}),
+            grid=obj.get("grid"), occupancy_sums=occupancy)
+    except FabdslError as exc:
+        raise FabdslError(f"{label}: {exc}") from None
+
+
+def _number(value) -> float:
+    """A JSON number (null, as written for a non-finite value, is NaN)."""
+    return float("nan") if value is None else float(value)
