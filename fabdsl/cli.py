@@ -1,5 +1,5 @@
-"""The ``fabdsl`` command line: fit, simulate, check, evaluate. A thin layer over
-`fabdsl.api`, `fabdsl.agent` and `fabdsl.baselines`.
+"""The ``fabdsl`` command line: fit, simulate, decode, evaluate, plot, check. A thin layer
+over `fabdsl.api`, `fabdsl.inference`, `fabdsl.agent` and `fabdsl.baselines`.
 
 This module imports only the standard library at first: `main` installs the interrupt
 handler (`fabdsl.interrupt`) before numpy, sympy and numba are imported, so that a Ctrl-C
@@ -167,6 +167,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --data: the sequence to draw (default 0)")
     p.set_defaults(run=run_plot)
 
+    p = sub.add_parser("decode",
+                       help="filter, smooth and Viterbi-decode data with a result's (or known) "
+                            "parameters")
+    p.add_argument("model", metavar="MODEL", help="model file (.py)")
+    p.add_argument("data", metavar="DATA", nargs="+",
+                   help="data file (.npz), or several: shards of sequences, taken in order")
+    p.add_argument("--params", required=True, metavar="JSON",
+                   help="a result file of fabdsl fit, or a parameter file as simulate reads")
+    p.add_argument("--out", "-o", required=True, metavar="DECODED",
+                   help="output .npz: filtered, smoothed, map_states, map_log_prob, "
+                        "log_likelihood, state_values")
+    p.set_defaults(run=run_decode)
+
     p = sub.add_parser("check", help="compile a model and print what was derived")
     p.add_argument("model", metavar="MODEL")
     p.set_defaults(run=run_check)
@@ -310,6 +323,34 @@ def run_simulate(args) -> int:
                  inputs=inputs)
     print(f"wrote {args.n} sequences of {args.T} steps to {args.out}")
     return 0
+
+
+def run_decode(args) -> int:
+    import numpy as np
+
+    from . import api
+    from .inference import Decoder
+
+    inputs = [("model file", args.model), ("parameters file", args.params)] + \
+        [("data file", d) for d in args.data]
+    check_target(args.out, "decoded file", inputs)
+    model = api.load_model(args.model)
+    decoder = Decoder(model, args.params)
+    data = api.load_data(args.data, model)
+    decoded = decoder.decode(data)
+    buf = io.BytesIO()
+    np.savez(buf, **decoded.arrays())
+    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="decoded file",
+                 inputs=inputs)
+    print(f"decoded {data.n_sequences} sequences ({data.n_steps} steps) with {decoder.label}")
+    print(f"log-likelihood {decoded.log_likelihood.sum():.2f}   MAP path log-probability "
+          f"{decoded.map_log_prob.sum():.2f}   states {_values(decoded.state_values)}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _values(values) -> str:
+    return ", ".join(f"{v:g}" for v in values)
 
 
 def run_plot(args) -> int:
