@@ -92,7 +92,7 @@ def _shard_paths(paths) -> list:
 
 def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-        moves: bool = True, progress: Callable | None = None, dask=None,
+        moves: bool = True, progress: Callable | bool | None = None, dask=None,
         **options) -> FitResult:
     """Fit by FABPS and select the number of states.
 
@@ -101,7 +101,8 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     model
         A model file path, an `fd.Model` or a compiled model.
     data
-        A data file path, a dict of arrays, or a `Dataset`.
+        A data file path, a list of shard paths, a dict of arrays, a `Dataset` or
+        `fd.Sequences` (a numpy array is refused: give ``{"observations": array}``).
     criterion
         ``wfic`` (reward-weighted, default), ``fic`` (all weights 1) or ``ml`` (no penalty,
         fixed K: plain EM); or a baseline: ``bic`` (`fabdsl.baselines.fit_bic`) or ``cv``
@@ -112,17 +113,53 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     restarts
         Independent seeded starts; the best final criterion is kept.
     seed
-        Seed of every random choice; recorded in the result.
+        Seed of every random choice (an integer of at least 0); recorded in the result.
+    max_iter
+        Iterations of each FAB path at most (a path that reaches it is reported as not
+        converged).
+    tol
+        A path has converged when the criterion changes by at most `tol` times its value
+        from one iteration to the next.
     moves
-        Delete and merge moves after each converged FAB path (spec §4).
+        Delete (and, with ``merge=True``, merge) moves after each converged FAB path
+        (spec §4).
     progress
-        Called with the current path state after every iteration.
+        True: a progress line on stderr (elapsed time, restart r of R, the best criterion
+        so far), whose last line is the selected model; or a callable, called with the
+        current path state after every iteration; None or False: nothing.
     dask
         A Dask scheduler address or `distributed.Client`: `data` is then one or more .npz
         files (shards of sequences) that the workers read, and the E-step and the M-step's
         sums run beside the data (`fabdsl.engine.backend`); the result equals the local
         fit up to the order of additions. Needs the `dask` extra.
+    **options
+        The other fields of `fabdsl.engine.options.FitOptions`: ``merge``, ``init``
+        (``auto``, ``kmeans``, ``random``), ``jobs`` (processes), ``kernel`` (``auto``,
+        ``compiled``, ``numpy``, ``fused``), ``shrink_threshold``, ``screen_iter``,
+        ``finalists``, ``search_tol``; and the baselines' ``k_range``, ``j_range``,
+        ``folds``. An unknown name is a `FabdslError` listing the known ones.
+
+    Returns
+    -------
+    FitResult
+        The selected model, its criterion and trace, and the training posterior ``q``
+        (None for a fit on a Dask cluster, where it stays with the workers).
     """
+    if progress is True:  # a progress line on stderr, ending with the selected model
+        from .progress import Progress
+
+        line = Progress(restarts=restarts)
+        try:
+            result = fit(model, data, criterion=criterion, max_states=max_states,
+                         restarts=restarts, seed=seed, max_iter=max_iter, tol=tol, moves=moves,
+                         progress=line, dask=dask, **options)
+        except BaseException:
+            line.close()
+            raise
+        line.finish(result)
+        return result
+    if progress is False:
+        progress = None
     model = load_model(model)
     if dask is not None:
         if criterion in ("bic", "cv"):

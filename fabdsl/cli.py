@@ -12,13 +12,13 @@ import argparse
 import io
 import json
 import sys
-import time
 import warnings
 from pathlib import Path
 
 from . import __version__, interrupt
 from .errors import FabdslError, FabdslWarning
 from .io.atomic import check_target, write_atomic
+from .progress import Progress
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -186,38 +186,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Progress:
-    """One status line on stderr: rewritten in place on a terminal, else every 10 s."""
-
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
-        self.every = 0.2 if self.tty else 10.0
-        self.last = 0.0
-        self.shown = False
-
-    def __call__(self, state) -> None:
-        now = time.monotonic()
-        if now - self.last < self.every:
-            return
-        self.last = now
-        moves = sum(1 for h in state.history if h.get("event") == "move")
-        stage = state.history[-1].get("stage", "") if state.history else ""
-        line = (f"{stage:<30} iter {state.n_iter:>4}  K={state.K:<2} "
-                f"criterion {state.wfic:>14.3f}  accepted moves {moves}")
-        if self.tty:
-            self.stream.write("\r" + line)
-            self.shown = True
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.shown:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 def run_fit(args) -> int:
     from . import api, guards
 
@@ -234,14 +202,17 @@ def run_fit(args) -> int:
     extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}
     if args.dask:
         extra["dask"] = args.dask
-    progress = None if args.quiet else Progress()
+    progress = None if args.quiet else Progress(restarts=args.restarts)
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,
                          restarts=args.restarts, seed=args.seed, max_iter=args.max_iter,
                          tol=args.tol, moves=not args.no_moves, progress=progress, **extra)
-    finally:
+    except BaseException:
         if progress is not None:
             progress.close()
+        raise
+    if progress is not None:
+        progress.finish(result)  # the last line is the selected model
     if args.out:
         result.save(args.out, reproducible=args.reproducible, inputs=inputs)
     if not args.quiet:

@@ -14,7 +14,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import api
 from .errors import FabdslError
 
 __all__ = ["FABPS", "Sequences"]
@@ -39,6 +38,8 @@ class Sequences:
     """
 
     def __init__(self, data, model):
+        from . import api  # fabdsl.api re-exports this module's FABPS: imported late
+
         self.model = api.load_model(model)
         self.dataset = api.load_data(data, self.model)
 
@@ -215,6 +216,8 @@ class FABPS:
         -------
         FABPS
         """
+        from . import api
+
         result = api.fit(self.model, _data(X), progress=progress, **self._fit_options())
         self._set_result(result)
         return self

@@ -11,6 +11,7 @@ family defined in ``__main__`` does not, for example).
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from pathlib import Path
 
@@ -45,16 +46,15 @@ def rebuild_model(reference):
 
         return compile_model(reference[1], where=reference[2])
     _, source, where, digest = reference
+    actual = hashlib.sha256(source.encode()).hexdigest()  # CompiledModel.source_hash's
+    if actual != digest:
+        raise FabdslError(f"{where}: the pickled model's source has hash {actual[:12]}, not "
+                          f"the recorded {digest[:12]}; the pickle is damaged")
     with _lock:
         if digest not in _REBUILT:
             from .io.modelfile import load_model_source
 
-            compiled = load_model_source(source, where)
-            if compiled.source_hash != digest:
-                raise FabdslError(f"{where}: the model rebuilt from the pickle's source has "
-                                  f"hash {compiled.source_hash[:12]}, not the recorded "
-                                  f"{digest[:12]}")
-            _REBUILT[digest] = compiled
+            _REBUILT[digest] = load_model_source(source, where)
         return _REBUILT[digest]
 
 
