@@ -176,6 +176,11 @@ def main() -> None:
                      f"{peak:.0f} MiB ({'fused E-step' if series[-1]['fused'] else 'compiled'})",
                      peak < 4 * GIB))
 
+    import decode  # issue 12: decoding a new log against hmmlearn (benchmarks/decode.py)
+
+    rows.append(decode.target_row(decode.run(1_000_000, args.repeats), 1_000_000,
+                                  args.repeats))
+
     print("\n| target | measured | met |\n|---|---|---|")
     for target, measured, met in rows:
         print(f"| {target} | {measured} | {'' if met is None else 'yes' if met else 'NO'} |")

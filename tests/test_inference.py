@@ -404,3 +404,24 @@ def test_inference_inputs_are_validated():
         decoder.smooth({"obs": np.zeros((2, 3))})
     with pytest.raises(fd.FabdslError, match="needs parameters"):
         Decoder(gaussian_model())
+
+
+def test_split_viterbi_of_a_long_sequence_is_the_serial_one():
+    """The two-thread Viterbi of a long sequence (forward over one half, backward over the
+    other) gives the serial kernel's path and log-probability, and numpy's."""
+    if not kern.numba_available():
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(8)
+    K, T = 4, 5000
+    log_e = rng.normal(0, 2, size=(2, T, K))
+    A = random_simplex(rng, 2, K, K)
+    index = rng.integers(0, 2, size=(2, T))
+    lengths = np.array([T, 3001])
+    log_p0 = np.log(random_simplex(rng, K))
+    args = (log_e, log_p0, A, index, lengths)
+    split = kern.viterbi_compiled(*args, split_min=1000)
+    serial = kern.viterbi_compiled(*args, split_min=10**9)
+    reference = kern.viterbi_numpy(*args)
+    for other in (serial, reference):
+        np.testing.assert_array_equal(split[0], other[0])
+        np.testing.assert_allclose(split[1], other[1], rtol=1e-12)
