@@ -152,17 +152,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the evaluation (.json)")
     p.set_defaults(run=run_evaluate)
 
-    p = sub.add_parser("plot", help="draw a result's criterion trace and policies (PNG files; "
-                                    "needs matplotlib: pip install 'fabdsl[plot]')")
+    p = sub.add_parser("plot", help="draw a result's criterion trace, transitions and densities "
+                                    "(PNG files; needs matplotlib: pip install 'fabdsl[plot]')")
     p.add_argument("result", metavar="RESULT", help="result file (.json) of fabdsl fit")
     p.add_argument("--truth", metavar="TRUTH",
                    help="truth file whose policies are drawn beside the fitted ones")
     p.add_argument("--out", default=".", metavar="DIR",
-                   help="folder for trace.png and policies.png (default: the current one)")
+                   help="folder for the PNG files (default: the current one)")
     p.add_argument("--data", metavar="DATA",
-                   help="also draw one sequence of this data file with its filtered belief "
-                        "(sequence.png); needs --model")
-    p.add_argument("--model", metavar="MODEL", help="model file RESULT was fitted with")
+                   help="also draw one sequence of this data file with its smoothed "
+                        "posterior (posterior.png) and, for a model with actions, the "
+                        "agent's filtered belief (sequence.png); needs --model")
+    p.add_argument("--model", metavar="MODEL",
+                   help="model file RESULT was fitted with: the policy and observation "
+                        "densities of any family (policies.png, observations.png)")
     p.add_argument("--sequence", type=int, default=0, metavar="I",
                    help="with --data: the sequence to draw (default 0)")
     p.set_defaults(run=run_plot)
@@ -332,32 +335,64 @@ def run_plot(args) -> int:
     out = Path(args.out)
     if not out.is_dir():
         raise FabdslError(f"--out {out}: no such folder")
-    if (args.data is None) != (args.model is None):
-        raise FabdslError("--data and --model go together: the sequence plot needs the model "
-                          "the result was fitted with")
+    if args.data is not None and args.model is None:
+        raise FabdslError("--data needs --model: the sequence plots need the model the result "
+                          "was fitted with")
     inputs = [("result file", args.result), ("truth file", args.truth),
               ("data file", args.data), ("model file", args.model)]
-    names = ["trace.png", "policies.png"] + (["sequence.png"] if args.data else [])
-    for name in names:
+    model = api.load_model(args.model) if args.model else None
+    drawings = _plot_drawings(plot, result, truth, model, args)
+    for name, _ in drawings:
         check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
     figures = []
     with _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
                                                     if args.truth else "")):
-        fig, ax = plot.new_figure()
-        plot.plot_trace(result, ax=ax)
-        figures.append((fig, out / "trace.png"))
-        fig, ax = plot.new_figure()
-        plot.plot_policies(result, truth, ax=ax)
-        figures.append((fig, out / "policies.png"))
-        if args.data is not None:
-            fig = plot.plot_sequence(result, args.data, i=args.sequence,
-                                     model=api.load_model(args.model))
-            figures.append((fig, out / "sequence.png"))
+        for name, draw in drawings:
+            figures.append((draw(), out / name))
     for fig, path in figures:
         plot.save_figure(fig, path, inputs=inputs)
         print(f"wrote {path}")
     return 0
+
+
+def _plot_drawings(plot, result: dict, truth, model, args) -> list:
+    """(file name, function returning the figure) of every figure `plot` draws: the trace
+    and the transitions always; with the model, each state's policy and observation
+    densities from the compiled log-densities (any family), else the policy from the
+    file's loc and scale where it has them; with data, the smoothed posterior of one
+    sequence and, for a model with actions, the agent's filtered belief."""
+    def on_axes(draw):
+        def make():
+            fig, ax = plot.new_figure()
+            draw(ax)
+            return fig
+        return make
+
+    out = [("trace.png", on_axes(lambda ax: plot.plot_trace(result, ax=ax))),
+           ("transitions.png", lambda: plot.plot_transitions(result))]
+    if model is not None:
+        if model.policy is not None:
+            out.append(("policies.png", on_axes(lambda ax: plot.plot_densities(
+                result, "policy", model, truth, ax=ax))))
+        space = model.observation.variable.space
+        if space.dim is None or space.discrete:
+            out.append(("observations.png", on_axes(lambda ax: plot.plot_densities(
+                result, "observation", model, truth, ax=ax))))
+    elif any("loc" in (s.get("policy") or {}) or "components" in (s.get("policy") or {})
+             for s in result.get("states", [])):
+        out.append(("policies.png", on_axes(lambda ax: plot.plot_policies(result, truth,
+                                                                          ax=ax))))
+    else:
+        print("no policies.png: the result has no Normal or Laplace policy to draw from the "
+              "file alone; give --model MODEL to draw any family's densities")
+    if args.data is not None:
+        out.append(("posterior.png", lambda: plot.plot_posterior(
+            result, args.data, i=args.sequence, model=model)))
+        if model.policy is not None:
+            out.append(("sequence.png", lambda: plot.plot_sequence(
+                result, args.data, i=args.sequence, model=model)))
+    return out
 
 
 class _Malformed:

@@ -1,5 +1,9 @@
 """Figures of a fit, after the paper's: the criterion trace (Fig. 1), the policy density of
-each state against the truth (Fig. 2) and one sequence with its filtered belief (Fig. 3).
+each state against the truth (Fig. 2) and one sequence with its filtered belief (Fig. 3);
+and for any model: each state's observation or policy density evaluated from the compiled
+log-density (`plot_densities`: Normal, Laplace, Categorical as bars, mixtures, user
+families), the transition matrix (`plot_transitions`) and the smoothed posterior of a
+sequence (`plot_posterior`).
 
 matplotlib is an optional extra (``pip install 'fabdsl[plot]'``): it is imported inside the
 functions, so ``import fabdsl`` never needs it. Figures made here are drawn on the Agg
@@ -19,7 +23,8 @@ from .errors import FabdslError
 from .io.atomic import write_atomic
 from .result import FitResult, read_result
 
-__all__ = ["new_figure", "plot_policies", "plot_sequence", "plot_trace", "save_figure"]
+__all__ = ["new_figure", "plot_densities", "plot_policies", "plot_posterior", "plot_sequence",
+           "plot_trace", "plot_transitions", "save_figure"]
 
 _MISSING = "plotting needs matplotlib: pip install 'fabdsl[plot]'"
 
@@ -121,8 +126,11 @@ def plot_trace(result, ax=None):
         i = stages.index(e["move"])
         ax.axvline(x[i], color="0.5", ls=":", lw=1)
         ax.plot(x[i], crit[i], "v", color="C3", ms=7)
-        ax.annotate(e["move"], (x[i], crit[i]), textcoords="offset points", xytext=(3, 6),
-                    fontsize=7, rotation=90, va="bottom")
+        # the label stands inside the axes, along the move's line from the bottom: it can
+        # neither cover the title nor push the plot down (as labels above the curve did)
+        ax.annotate(e["move"], xy=(x[i], 0.03), xycoords=("data", "axes fraction"),
+                    xytext=(2, 0), textcoords="offset points", fontsize=7, rotation=90,
+                    va="bottom", ha="left", color="0.3", annotation_clip=True)
     ax.set_title(f"{name} and K over the iterations (selected K = {d.get('n_states')})")
     return ax
 
@@ -282,9 +290,10 @@ def plot_sequence(result, data, i: int = 0, model=None, title: str | None = None
     top.legend(fontsize=7, loc="upper right")
     values = batch.values
     order = np.argsort(values)
-    bottom.imshow(belief[:, order].T, aspect="auto", origin="lower", cmap="Greys",
-                  vmin=0, vmax=1, interpolation="nearest",
-                  extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
+    image = bottom.imshow(belief[:, order].T, aspect="auto", origin="lower", cmap="Greys",
+                          vmin=0, vmax=1, interpolation="nearest",
+                          extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
+    fig.colorbar(image, ax=bottom, label="b_t(k)", pad=0.01)
     bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
     bottom.plot(t, np.argmax(belief[:, order], axis=1), color="C3", lw=1, label="argmax b_t")
     if ds.states is not None:
@@ -297,4 +306,245 @@ def plot_sequence(result, data, i: int = 0, model=None, title: str | None = None
     bottom.set_xlabel("t")
     bottom.legend(fontsize=7, loc="upper right")
     fig.suptitle(title or f"model {batch.model.name!r}, sequence {i}: filtered belief b_t")
+    return fig
+
+
+# ---- densities from the compiled model, for any family -----------------------------------------
+
+def _decoder(result, model=None, what: str = "plot"):
+    """A `fabdsl.inference.Decoder` of a FitResult, or of a result (dict or path) with its
+    model."""
+    from .inference import Decoder
+
+    if isinstance(result, FitResult):
+        return Decoder(result)
+    if model is None:
+        raise FabdslError(f"{what}: a result dict or file needs model=... (the model file "
+                          f"it was fitted with)")
+    return Decoder(model, result if isinstance(result, (dict, str, Path)) else
+                   _as_dict(result))
+
+
+def _family_of(decoder, role: str):
+    fam = decoder.model.observation if role == "observation" else decoder.model.policy
+    if fam is None:
+        raise FabdslError(f"plot_densities: model {decoder.model.name!r} declares no "
+                          f"{'action' if role == 'policy' else role}")
+    return fam, decoder.params["emissions"][0 if role == "observation" else 1]
+
+
+def _grid(fam, values, params, seed: int = 0) -> np.ndarray:
+    """Where to draw a real density: the 0.5 % to 99.5 % quantiles of draws from every
+    state (any family with a sampler), else loc +- 4 scale, else [-5, 5]."""
+    rng = np.random.default_rng(seed)
+    K = len(values)
+    try:
+        idx = np.repeat(np.arange(K), 2000)
+        rows = {k: np.asarray(v)[idx] for k, v in params.items()}
+        draws = np.asarray(fam.sample(rng, values[idx], rows, None), dtype=float)[:, 0]
+        lo, hi = np.nanquantile(draws, [0.005, 0.995])
+        if np.nanmin(draws) >= 0:  # a family on [0, inf) (counts, scales): not below 0
+            return np.linspace(0.0, hi + 0.1 * max(hi - lo, 1.0), 500)
+    except Exception:  # noqa: BLE001 - a user family without a sampler, or a failing one
+        if "loc" in params and "scale" in params:
+            loc, scale = np.ravel(params["loc"]), np.ravel(params["scale"])
+            lo, hi = float(np.min(loc - 4 * scale)), float(np.max(loc + 4 * scale))
+        else:
+            lo, hi = -5.0, 5.0
+    pad = 0.1 * (hi - lo) if hi > lo else 1.0
+    return np.linspace(lo - pad, hi + pad, 500)
+
+
+def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None):
+    """Each state's observation or policy density, evaluated from the compiled
+    log-density: any family (Normal, Laplace, mixtures, user families); a discrete space
+    (Categorical) as grouped bars.
+
+    Parameters
+    ----------
+    result
+        A `FitResult`; or a result dict or path (or a parameter file), then with `model`.
+    role
+        ``"policy"`` or ``"observation"``.
+    model
+        The model the result was fitted with, when `result` is not a `FitResult`.
+    truth
+        Optional true parameters (a dict or a parameter file path) of the same model,
+        drawn dashed (bars: outlined) in the colour of the state of the same value.
+    ax
+        A matplotlib Axes to draw on; default a new figure.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
+    if role not in ("policy", "observation"):
+        raise FabdslError(f"plot_densities: role {role!r}: expected 'policy' or 'observation'")
+    fitted = _decoder(result, model, "plot_densities")
+    fam, params = _family_of(fitted, role)
+    space = fam.variable.space
+    if space.dim is not None and not space.discrete:
+        raise FabdslError(f"plot_densities: the {role} space is {space.describe()}; only "
+                          f"scalar densities are drawn")
+    sets = [(fitted, params, "fitted")]
+    if truth is not None:
+        from .inference import Decoder
+
+        true = Decoder(fitted.model, truth)
+        sets.append((true, _family_of(true, role)[1], "true"))
+    values = sorted({float(v) for d, _, _ in sets for v in d.state_values})
+    colour = {v: f"C{i % 10}" for i, v in enumerate(values)}
+    ax = _axes(ax)
+    what = "π_k(a)" if role == "policy" else "p(o | k)"
+    if space.discrete:
+        cats = np.arange(space.n)
+        n_bars = sum(d.n_states for d, _, _ in sets)
+        width = 0.8 / n_bars
+        b = 0
+        for d, p, kind in sets:
+            probs = np.exp(fam.log_density(cats[:, None].astype(float), d.state_values, p))
+            for k, v in enumerate(d.state_values):
+                style = {"color": colour[float(v)]} if kind == "fitted" else \
+                    {"facecolor": "none", "edgecolor": colour[float(v)], "hatch": "//"}
+                ax.bar(cats - 0.4 + (b + 0.5) * width, probs[:, k], width, label=
+                       f"state {v:g} {kind}", **style)
+                b += 1
+        ax.set_xticks(cats)
+        ax.set_xlabel("action a" if role == "policy" else "observation o")
+        ax.set_ylabel(f"probability {what}")
+    else:
+        x = _grid(fam, fitted.state_values, params)
+        for d, p, kind in sets:
+            dens = np.exp(fam.log_density(x[:, None], d.state_values, p))
+            for k, v in enumerate(d.state_values):
+                ax.plot(x, dens[:, k], color=colour[float(v)],
+                        lw=1.8 if kind == "fitted" else 1.2,
+                        ls="-" if kind == "fitted" else "--", label=f"state {v:g} {kind}")
+        ax.set_xlabel("action a" if role == "policy" else "observation o")
+        ax.set_ylabel(f"density {what}")
+    family = getattr(getattr(fam, "family", None), "name", None) or type(fam).__name__
+    ax.set_title(f"{role} of each state: {family} (K = {fitted.n_states}"
+                 + ("" if truth is None else f"; true K = {sets[1][0].n_states}") + ")")
+    ax.legend(fontsize=7)
+    return ax
+
+
+def plot_transitions(result, ax=None):
+    """The fitted transition probabilities as a heatmap with a colour bar: p(s_t = k |
+    s_{t-1} = k') for a tabular family (one panel per previous action with
+    ``by_action``), the vector λ for a nearest-rank family (a one-row heatmap).
+
+    Parameters
+    ----------
+    result
+        A `FitResult`, a result dict or the path of a result file.
+    ax
+        A matplotlib Axes to draw on (a tabular family by action needs a figure of its
+        own: `ax` must then be None); default a new figure.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    d = _as_dict(result)
+    trans = d["transition"]
+    probs = np.asarray(trans["probs"], dtype=float)
+    values = [f"{float(s['value']):g}" for s in d["states"]]
+    if probs.ndim == 1:  # nearest-rank: lambda_j, the j-th nearest state value
+        mats, titles = [probs[None, :]], ["nearest-rank λ_j"]
+    elif probs.ndim == 2:
+        mats, titles = [probs], ["p(s_t = k | s_{t-1} = k')"]
+    else:
+        mats = list(probs)
+        titles = [f"previous action {a}: p(k | k', a)" for a in range(len(mats))]
+    if ax is not None and len(mats) > 1:
+        raise FabdslError("plot_transitions: a transition by action draws one panel per "
+                          "action; leave ax=None")
+    if ax is None:
+        height = 2.4 if mats[0].shape[0] == 1 else 3.8
+        fig, axes = new_figure(1, len(mats), figsize=(4.2 * len(mats) + 1.0, height),
+                               squeeze=False)
+        axes = list(axes[0])
+    else:
+        fig, axes = ax.figure, [ax]
+    for a, mat, title in zip(axes, mats, titles, strict=True):
+        image = a.imshow(mat, cmap="Blues", vmin=0, vmax=1, aspect="auto")
+        for (r, c), v in np.ndenumerate(mat):
+            a.text(c, r, f"{v:.2f}", ha="center", va="center", fontsize=7,
+                   color="white" if v > 0.6 else "black")
+        if mat.shape[0] == 1:
+            a.set_yticks([])
+            a.set_xticks(range(mat.shape[1]), [str(j + 1) for j in range(mat.shape[1])])
+            a.set_xlabel("j (rank of the next state's distance to the target)")
+        else:
+            a.set_xticks(range(len(values)), values)
+            a.set_yticks(range(len(values)), values)
+            a.set_xlabel("to state k (value)")
+            a.set_ylabel("from state k' (value)")
+        a.set_title(title, fontsize=9)
+        fig.colorbar(image, ax=a, label="probability", pad=0.02)
+    fig.suptitle(f"transition ({trans.get('family', '?')}), K = {len(values)}")
+    return fig
+
+
+def plot_posterior(result, data, i: int = 0, model=None, title: str | None = None):
+    """One sequence's data and its smoothed posterior p(s_t | the whole sequence) over
+    time, with a colour bar and the Viterbi path; any model, with or without actions.
+
+    Parameters
+    ----------
+    result
+        A `FitResult`; or a result dict or path (or a parameter file), then with `model`.
+    data
+        A data file path, a dict of arrays or a `Dataset`.
+    i
+        The sequence to draw.
+    model
+        The model the result was fitted with, when `result` is not a `FitResult`.
+    title
+        Figure title (default names the model and the sequence).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Two panels: the observations (and actions) over t, and the posterior (states × t).
+    """
+    _matplotlib()
+    decoder = _decoder(result, model, "plot_posterior")
+    ds = decoder.data(data)
+    if not 0 <= i < ds.n_sequences:
+        raise FabdslError(f"plot_posterior: sequence {i} out of range (0 to "
+                          f"{ds.n_sequences - 1})")
+    one = ds.sequences(np.array([i]), f"sequence {i}")
+    decoded = decoder.decode(one)
+    L = int(one.lengths[0])
+    post, path = decoded.smoothed[0, :L], decoded.map_states[0, :L]
+    t = np.arange(L)
+    fig, (top, bottom) = new_figure(2, 1, figsize=(7.0, 5.0), sharex=True)
+    for j in range(one.observations.shape[2]):
+        top.plot(t, one.observations[0, :L, j], ".-", color="C0", lw=0.8, ms=3,
+                 label="observation" if j == 0 else None)
+    if one.actions is not None:
+        for j in range(one.actions.shape[2]):
+            top.plot(t, one.actions[0, :L, j], ".-", color="C2", lw=0.8, ms=3,
+                     label="action" if j == 0 else None)
+    top.set_ylabel("value")
+    top.legend(fontsize=7, loc="upper right")
+    values = decoder.state_values
+    order = np.argsort(values)
+    rank = np.argsort(order)  # row of each state in the drawn order
+    image = bottom.imshow(post[:, order].T, aspect="auto", origin="lower", cmap="Greys",
+                          vmin=0, vmax=1, interpolation="nearest",
+                          extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
+    fig.colorbar(image, ax=bottom, label="p(s_t = k | sequence)", pad=0.01)
+    bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
+    bottom.plot(t, rank[path], color="C3", lw=1, label="Viterbi path")
+    if one.states is not None:
+        true_vals = decoder.model.values[np.asarray(one.states[0, :L], dtype=int)]
+        rows = np.abs(values[order][None, :] - true_vals[:, None]).argmin(axis=1)
+        bottom.plot(t, rows, "o", color="C1", ms=2.5, label="true state")
+    bottom.set_ylabel("state value")
+    bottom.set_xlabel("t")
+    bottom.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title or f"model {decoder.model.name!r}, sequence {i}: smoothed posterior")
     return fig

@@ -101,7 +101,7 @@ def test_cli_plot_errors(normal_fit, tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err
     assert main(["plot", str(tmp_path / "r.json"), "--out", str(tmp_path),
                  "--data", "x.npz"]) == 2
-    assert "--data and --model go together" in capsys.readouterr().err
+    assert "--data needs --model" in capsys.readouterr().err
 
 
 def test_missing_matplotlib_is_a_clear_error(monkeypatch, normal_fit):
