@@ -3,7 +3,8 @@ too.
 
 One plain line, rewritten in place on a terminal and printed every 10 s otherwise, with
 the time since the fit started, the restart running (r of R), its stage, iteration and
-K, and the best criterion seen so far. `finish` writes the last line: the selected
+K, and the best criterion so far (of the finished restarts' and the running one's kept
+path). `finish` writes the last line: the selected
 model, so that the last thing shown is never a K that was not selected.
 """
 
@@ -33,8 +34,16 @@ class Progress:
         self.started = time.monotonic()
         self.last = -float("inf")
         self.shown = False
-        self.best = -float("inf")
         self.restart = 0
+        self.finals: list[float] = []  # the kept criterion of each finished restart
+        self.kept = None  # the current restart's latest criterion on its kept path
+
+    @property
+    def best(self) -> float | None:
+        """The best criterion so far: of the finished restarts and of the kept path of the
+        running one (a move candidate being screened is not kept, so it does not count)."""
+        values = self.finals + ([] if self.kept is None else [self.kept])
+        return max(values) if values else None
 
     def elapsed(self) -> str:
         seconds = time.monotonic() - self.started
@@ -42,12 +51,20 @@ class Progress:
         return f"{int(minutes)}:{sec:04.1f}" if minutes else f"{sec:.1f} s"
 
     def __call__(self, state) -> None:
-        self.best = max(self.best, float(state.wfic))
         stage = state.history[-1].get("stage", "") if state.history else ""
+        restart = self.restart
         for entry in state.history:  # a path's first iterations name its restart
             if str(entry.get("stage", "")).startswith("restart "):
-                self.restart = int(entry["stage"].split()[1])
+                restart = int(entry["stage"].split()[1])
                 break
+        if restart != self.restart:
+            # restarts run one after the other, each ending on its kept state's polish:
+            # the previous restart's last kept value is its final criterion
+            if self.kept is not None:
+                self.finals.append(self.kept)
+            self.restart, self.kept = restart, None
+        if stage.startswith("restart ") or stage == "polish":
+            self.kept = float(state.wfic)
         now = time.monotonic()
         if now - self.last < self.every:
             return
@@ -55,9 +72,10 @@ class Progress:
         moves = sum(1 for h in state.history if h.get("event") == "move")
         of = f"/{self.restarts}" if self.restarts else ""
         what = "moves" if not stage.startswith("restart") else "FAB path"
+        best = "-" if self.best is None else f"{self.best:.3f}"
         self._write(f"{self.elapsed():>9}  restart {self.restart + 1}{of}  {what:<8} "
                     f"iter {state.n_iter:>4}  K={state.K:<2} criterion {state.wfic:>12.3f}  "
-                    f"best {self.best:>12.3f}  moves {moves}")
+                    f"best {best:>12}  moves {moves}")
 
     def _write(self, line: str, final: bool = False) -> None:
         if self.tty:

@@ -36,10 +36,14 @@ def test_progress_line_shows_restart_of_total_and_the_best_so_far():
     line = Progress(restarts=3, stream=out)
     line.every = 0.0  # every call prints, as a terminal's would every 0.2 s
     line(State(-10.0, 0))
+    candidate = State(-5.0, 0)  # a move candidate being screened: not a kept path
+    candidate.history.append({"iteration": 2, "wfic": -5.0, "stage": "delete state 3"})
+    line(candidate)
     line(State(-12.0, 1))
     lines = out.getvalue().splitlines()
-    assert "restart 1/3" in lines[0] and "restart 2/3" in lines[1]
-    assert "best      -10.000" in lines[1]  # the best of both, not the current
+    assert "restart 1/3" in lines[0] and "restart 2/3" in lines[2]
+    assert lines[1].endswith("best      -10.000  moves 0")  # the candidate does not count
+    assert lines[2].endswith("best      -10.000  moves 0")  # restart 1's, not the current
 
 
 def test_cli_progress_last_line_is_the_selected_model(tmp_path, capsys):
