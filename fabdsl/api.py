@@ -31,7 +31,20 @@ from .simulate import simulate as _simulate
 
 
 def load_model(path_or_model: str | Path | Model) -> CompiledModel:
-    """Compile a model file (Python code, executed) or an `fd.Model` declaration."""
+    """Compile a model file (Python code, executed) or an `fd.Model` declaration.
+
+    Parameters
+    ----------
+    path_or_model
+        A model file path (its code runs: load only files you trust), an `fd.Model`, or a
+        compiled model (returned as it is).
+
+    Returns
+    -------
+    CompiledModel
+        The checked declaration with its compiled families (`describe()` is what
+        ``fabdsl check`` prints).
+    """
     if isinstance(path_or_model, CompiledModel):
         return path_or_model
     if isinstance(path_or_model, Model):
@@ -286,8 +299,31 @@ def _weights_info(model, engine: Engine) -> dict:
 
 def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
              record_rewards: bool = False, source: str = "parameters") -> dict[str, np.ndarray]:
-    """Simulate n sequences of T steps; `params` (a dict or a file path) as in a truth or
-    result file; `source` names a dict's origin in error messages."""
+    """Simulate sequences from a model with given parameters (the expert sees the state:
+    a_t ~ π_{s_t}).
+
+    Parameters
+    ----------
+    model
+        A model file path, an `fd.Model` or a compiled model.
+    params
+        The parameters: a dict, or the path of a truth (parameter) or result file.
+    n, T
+        Sequences and steps per sequence, both at least 1.
+    seed
+        Seed of every draw (an integer of at least 0).
+    record_rewards
+        Also return the rewards of the true states under ``rewards`` (a model with a
+        reward expression).
+    source
+        A dict's origin, named in error messages.
+
+    Returns
+    -------
+    dict of arrays
+        The data file's keys: ``observations``, ``actions`` (with an action), ``states``
+        (indices into the model's declared values) and ``rewards`` if asked for.
+    """
     model = load_model(model)
     if isinstance(params, (str, Path)):
         source = f"parameters file {params}"

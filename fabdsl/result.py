@@ -14,7 +14,6 @@ from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
 from .guards import check_finite_result
 from .io.atomic import write_atomic
-from .io.data import Dataset, dataset_from_arrays, load_data
 from .io.params import params_to_json
 
 FORMAT_VERSION = 1
@@ -83,14 +82,26 @@ class FitResult:
         return self.q.sum(axis=(0, 1)) if self.q is not None else self.occupancy_sums
 
     def log_likelihood(self, data=None) -> float:
-        """Observed-data log-likelihood of the fitted model on `data` (default: training data)."""
+        """Observed-data log-likelihood of the fitted model.
+
+        Parameters
+        ----------
+        data
+            None (the training data's, as the fit computed it), or a data file path, a list
+            of shard paths, a dict of arrays, a `Dataset` or `fd.Sequences`, validated as
+            `fd.load_data` does (a numpy array is a `FabdslError`).
+
+        Returns
+        -------
+        float
+            log p(data) under the fitted parameters, unweighted and unpenalised.
+        """
         if data is None:
             return self.train_log_likelihood
-        if isinstance(data, dict):
-            data = dataset_from_arrays(self.model, data)
-        elif not isinstance(data, Dataset):
-            data = load_data(data, self.model)
-        return model_log_likelihood(self.model, data, self.states, self.params)
+        from .api import load_data as load  # every kind of data, as fd.load_data takes it
+
+        return model_log_likelihood(self.model, load(data, self.model), self.states,
+                                    self.params)
 
     # ---- inference with the fitted parameters (fabdsl.inference: no FAB factors) ----------
     def decoder(self):
@@ -152,11 +163,29 @@ class FitResult:
         self.__dict__.update(state)
 
     def parameters(self) -> dict:
-        """`states`, `transition` and `initial` as in the result file."""
+        """The fitted parameters as in the result file.
+
+        Returns
+        -------
+        dict
+            ``states`` (one object per state: value, occupancy, each family's free
+            parameters), ``transition`` and ``initial`` (docs/file-formats.md).
+        """
         return params_to_json(self.model, self.states, self.params, self.occupancy)
 
     def to_dict(self, reproducible: bool = False) -> dict:
-        """The result file's object; `reproducible` leaves out `RUN_DEPENDENT`."""
+        """The result file's object.
+
+        Parameters
+        ----------
+        reproducible
+            Leave out the fields that differ between identical runs (`RUN_DEPENDENT`).
+
+        Returns
+        -------
+        dict
+            What `save` writes as JSON (non-finite numbers as None).
+        """
         out = {
             "format_version": FORMAT_VERSION,
             "fabdsl_version": __version__,
@@ -190,17 +219,30 @@ class FitResult:
 
         Parameters
         ----------
+        path
+            The result file (.json) to write.
         reproducible
             Leave out the fields that differ between identical runs (`RUN_DEPENDENT`).
         inputs
             ``(description, path)`` of the files the fit read; `path` may not be one of
             them (`fabdsl.io.atomic.check_target`).
+
+        Returns
+        -------
+        None
         """
         text = json.dumps(self.to_dict(reproducible), indent=1)
         write_atomic(path, lambda fh: fh.write(text.encode()), what="result file",
                      inputs=inputs)
 
     def summary(self) -> str:
+        """The text ``fabdsl fit`` prints: the selection, each state's parameters, the
+        transition and the accepted moves (and a baseline's grid).
+
+        Returns
+        -------
+        str
+        """
         d = self.data_info
         lines = [
             f"model {self.model.name!r}, criterion {self.criterion}, seed {self.seed}, "
@@ -292,13 +334,27 @@ def _finite(obj):
 
 
 def model_log_likelihood(compiled, data, states, params) -> float:
-    """Observed-data log-likelihood of `data` under the given parameters."""
+    """Observed-data log-likelihood of `data` (a `Dataset`) under the given parameters
+    (`states` indices into the model's values, `params` the internal arrays): a float."""
     engine = Engine(compiled.bind(data), FitOptions(criterion="ml"))
     return engine.log_likelihood(PathState(np.asarray(states), params, None))
 
 
 def read_result(path: str | Path, what: str = "result file") -> dict:
-    """The JSON object of a result file (or of a parameters file, `what` says which)."""
+    """The JSON object of a result file (or of a parameters file).
+
+    Parameters
+    ----------
+    path
+        The file to read.
+    what
+        What the file is, in error messages (``"result file"``, ``"parameters file"``).
+
+    Returns
+    -------
+    dict
+        The file's object; it must have ``states`` (else a `FabdslError`).
+    """
     path = Path(path)
     try:
         obj = json.loads(path.read_text(encoding="utf-8"))

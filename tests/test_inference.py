@@ -425,3 +425,14 @@ def test_split_viterbi_of_a_long_sequence_is_the_serial_one():
     for other in (serial, reference):
         np.testing.assert_array_equal(split[0], other[0])
         np.testing.assert_allclose(split[1], other[1], rtol=1e-12)
+
+
+def test_log_likelihood_and_score_refuse_a_numpy_array():
+    model = fd.load_model("models/gaussian_hmm.py")
+    sim = fd.simulate(model, "examples/gaussian_hmm.truth.json", n=4, T=10, seed=0)
+    result = fd.fit(model, sim, criterion="fic", restarts=1, max_iter=20)
+    for call in (lambda: result.log_likelihood(sim["observations"]),
+                 lambda: fd.load_data(sim["observations"], model),
+                 lambda: fd.FABPS(model).fit(sim).score(sim["observations"])):
+        with pytest.raises(fd.FabdslError, match="numpy array of shape"):
+            call()
