@@ -372,13 +372,16 @@ def _plot_drawings(plot, result: dict, truth, model, args) -> list:
     out = [("trace.png", on_axes(lambda ax: plot.plot_trace(result, ax=ax))),
            ("transitions.png", lambda: plot.plot_transitions(result))]
     if model is not None:
-        if model.policy is not None:
-            out.append(("policies.png", on_axes(lambda ax: plot.plot_densities(
-                result, "policy", model, truth, ax=ax))))
-        space = model.observation.variable.space
-        if space.dim is None or space.discrete:
-            out.append(("observations.png", on_axes(lambda ax: plot.plot_densities(
-                result, "observation", model, truth, ax=ax))))
+        for name, role, fam in (("policies.png", "policy", model.policy),
+                                ("observations.png", "observation", model.observation)):
+            if fam is None:
+                continue
+            reason = plot.undrawable(fam)
+            if reason is not None:
+                print(f"no {name}: the {role} family is not drawn: {reason}")
+                continue
+            out.append((name, on_axes(lambda ax, role=role: plot.plot_densities(
+                result, role, model, truth, ax=ax))))
     elif any("loc" in (s.get("policy") or {}) or "components" in (s.get("policy") or {})
              for s in result.get("states", [])):
         out.append(("policies.png", on_axes(lambda ax: plot.plot_policies(result, truth,

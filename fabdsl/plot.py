@@ -330,7 +330,22 @@ def _family_of(decoder, role: str):
     if fam is None:
         raise FabdslError(f"plot_densities: model {decoder.model.name!r} declares no "
                           f"{'action' if role == 'policy' else role}")
+    reason = undrawable(fam)
+    if reason is not None:
+        raise FabdslError(f"plot_densities: the {role} family is not drawn: {reason}")
     return fam, decoder.params["emissions"][0 if role == "observation" else 1]
+
+
+def undrawable(fam) -> str | None:
+    """Why `plot_densities` cannot draw a compiled family, or None if it can."""
+    from .compiler.linear import CompiledLinearGaussian
+
+    if isinstance(fam, CompiledLinearGaussian):
+        return "a LinearGaussian density depends on the step's features, not on the state alone"
+    space = fam.variable.space
+    if space.dim is not None and not space.discrete:
+        return f"its space is {space.describe()}; only scalar densities are drawn"
+    return None
 
 
 def _grid(fam, values, params, seed: int = 0) -> np.ndarray:
@@ -383,9 +398,6 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
     fitted = _decoder(result, model, "plot_densities")
     fam, params = _family_of(fitted, role)
     space = fam.variable.space
-    if space.dim is not None and not space.discrete:
-        raise FabdslError(f"plot_densities: the {role} space is {space.describe()}; only "
-                          f"scalar densities are drawn")
     sets = [(fitted, params, "fitted")]
     if truth is not None:
         from .inference import Decoder

@@ -157,3 +157,9 @@ def test_cli_plot_for_an_hmm_and_a_categorical_policy(tmp_path, hmm_fit, capsys)
     assert sorted(p.name for p in out2.iterdir()) == ["observations.png", "policies.png",
                                                       "trace.png", "transitions.png"]
     capsys.readouterr()
+
+
+def test_a_linear_gaussian_policy_is_left_out_with_the_reason():
+    model = fd.load_model(ROOT / "tests" / "models" / "linear_policy.py")
+    assert "features" in plot.undrawable(model.policy)
+    assert plot.undrawable(model.observation) is None
