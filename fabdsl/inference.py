@@ -229,8 +229,21 @@ class Decoder:
             0-based indices into `state_values`, -1 past each sequence's length.
         log_prob : (n,) float
             log p(path, data) of each sequence.
+
+        Notes
+        -----
+        On long data (`fabdsl.inference_fused.FUSED_MIN_STEPS`) a model whose one emission
+        is a closed-form plain family runs the fused pass, which evaluates the log-density
+        inside the recursion (`fabdsl.inference_fused`).
         """
-        return _viterbi(self.chain(data))
+        from .inference_fused import FUSED_MIN_STEPS, fused_viterbi
+
+        dataset = self.data(data)
+        if dataset.n_steps >= FUSED_MIN_STEPS:
+            out = fused_viterbi(self, dataset)
+            if out is not None:
+                return out
+        return _viterbi(self.chain(dataset))
 
     def score_samples(self, data) -> np.ndarray:
         """log p(data) of each sequence (observations, and actions for a model with them).

@@ -279,15 +279,22 @@ def viterbi_compiled(log_e, log_p0, A, index, lengths,
     lengths = np.asarray(lengths, dtype=np.int64)
     path = np.full((n, T), -1, dtype=np.int64)
     log_prob = np.zeros(n)
-    split_min = SPLIT_MIN if split_min is None else split_min
-    split = lengths >= max(split_min, 2) if (os.cpu_count() or 1) > 1 else \
-        np.zeros(n, dtype=bool)
+    split = split_rows(lengths, split_min)
     _kernel("viterbi")(log_e, log_p0, log_A, log_AT, index, np.where(split, 0, lengths),
                        path, log_prob)
     for i in np.flatnonzero(split):
         log_prob[i] = _viterbi_split(log_e[i], log_p0, log_A, log_AT, index[i],
                                      int(lengths[i]), path[i])
     return path, log_prob
+
+
+def split_rows(lengths: np.ndarray, split_min: int | None = None) -> np.ndarray:
+    """(n,) bool: the sequences whose Viterbi runs on two threads (at least `split_min`
+    steps, default `SPLIT_MIN`, on a machine with two cores or more)."""
+    split_min = SPLIT_MIN if split_min is None else split_min
+    if (os.cpu_count() or 1) < 2:
+        return np.zeros(len(lengths), dtype=bool)
+    return np.asarray(lengths) >= max(split_min, 2)
 
 
 def _viterbi_split(le, log_p0, log_A, log_AT, idx, L, path) -> float:

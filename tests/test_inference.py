@@ -436,3 +436,29 @@ def test_log_likelihood_and_score_refuse_a_numpy_array():
                  lambda: fd.FABPS(model).fit(sim).score(sim["observations"])):
         with pytest.raises(fd.FabdslError, match="numpy array of shape"):
             call()
+
+
+def test_fused_viterbi_is_the_array_viterbi():
+    """The pass with the log-density inside it (a one-emission closed-form model) gives the
+    array route's path and log-probability: ragged lengths, a missing observation, a long
+    sequence on two threads."""
+    from fabdsl import inference as inf
+    from fabdsl.inference_fused import fused_viterbi
+
+    if not kern.numba_available():
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(9)
+    decoder = Decoder(gaussian_model(), gaussian_params(rng, 4))
+    obs = rng.normal(0, 2, size=(3, 4000))
+    obs[1, 17] = np.nan
+    data = decoder.data({"observations": obs, "lengths": np.array([4000, 2500, 1])})
+    reference = inf._viterbi(decoder.chain(data))
+    for split_min in (1000, 10**9):
+        path, log_prob = fused_viterbi(decoder, data, split_min=split_min)
+        np.testing.assert_array_equal(path, reference[0])
+        np.testing.assert_allclose(log_prob, reference[1], rtol=1e-12)
+    # a model with a policy has two emissions: not fused
+    model = fd.load_model("models/paper_synthetic.py")
+    sim = fd.simulate(model, "examples/paper_synthetic.truth.json", n=2, T=5, seed=0)
+    truth = Decoder(model, "examples/paper_synthetic.truth.json")
+    assert fused_viterbi(truth, truth.data(sim)) is None
