@@ -385,7 +385,8 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
         The model the result was fitted with, when `result` is not a `FitResult`.
     truth
         Optional true parameters (a dict or a parameter file path) of the same model,
-        drawn dashed (bars: outlined) in the colour of the state of the same value.
+        drawn dashed (bars: hatched), in the colour of the fitted state of the same value
+        when every true value is a fitted one, else in colours of their own.
     ax
         A matplotlib Axes to draw on; default a new figure.
 
@@ -404,8 +405,7 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
 
         true = Decoder(fitted.model, truth)
         sets.append((true, _family_of(true, role)[1], "true"))
-    values = sorted({float(v) for d, _, _ in sets for v in d.state_values})
-    colour = {v: f"C{i % 10}" for i, v in enumerate(values)}
+    colour = _colours(sets)
     ax = _axes(ax)
     what = "π_k(a)" if role == "policy" else "p(o | k)"
     if space.discrete:
@@ -416,8 +416,8 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
         for d, p, kind in sets:
             probs = np.exp(fam.log_density(cats[:, None].astype(float), d.state_values, p))
             for k, v in enumerate(d.state_values):
-                style = {"color": colour[float(v)]} if kind == "fitted" else \
-                    {"facecolor": "none", "edgecolor": colour[float(v)], "hatch": "//"}
+                style = {"color": colour[kind, float(v)]} if kind == "fitted" else \
+                    {"facecolor": "none", "edgecolor": colour[kind, float(v)], "hatch": "//"}
                 ax.bar(cats - 0.4 + (b + 0.5) * width, probs[:, k], width, label=
                        f"state {v:g} {kind}", **style)
                 b += 1
@@ -429,7 +429,7 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
         for d, p, kind in sets:
             dens = np.exp(fam.log_density(x[:, None], d.state_values, p))
             for k, v in enumerate(d.state_values):
-                ax.plot(x, dens[:, k], color=colour[float(v)],
+                ax.plot(x, dens[:, k], color=colour[kind, float(v)],
                         lw=1.8 if kind == "fitted" else 1.2,
                         ls="-" if kind == "fitted" else "--", label=f"state {v:g} {kind}")
         ax.set_xlabel("action a" if role == "policy" else "observation o")
@@ -439,6 +439,22 @@ def plot_densities(result, role: str = "policy", model=None, truth=None, ax=None
                  + ("" if truth is None else f"; true K = {sets[1][0].n_states}") + ")")
     ax.legend(fontsize=7)
     return ax
+
+
+def _colours(sets) -> dict:
+    """(kind, state value) -> colour. The truth's states share the colour of the fitted
+    state of the same value when every true value is a fitted one (a model whose values
+    mean something, such as the paper's); otherwise (values that are labels, as in an HMM
+    after states were removed) the same value need not be the same state, so the truth
+    gets colours of its own."""
+    fitted = [float(v) for v in sets[0][0].state_values]
+    out = {("fitted", v): f"C{i % 10}" for i, v in enumerate(fitted)}
+    if len(sets) > 1:
+        true = [float(v) for v in sets[1][0].state_values]
+        shared = set(true) <= set(fitted)
+        for i, v in enumerate(true):
+            out["true", v] = out["fitted", v] if shared else f"C{(len(fitted) + i) % 10}"
+    return out
 
 
 def plot_transitions(result, ax=None):
