@@ -25,7 +25,6 @@ indices) past a sequence's length.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -379,11 +378,3 @@ def _smooth(chain: Chain) -> tuple[np.ndarray, np.ndarray]:
         return A[index[:, t0:t1]]
 
     return forward_backward(chain.log_e, chain.log_p0, matrices, chain.lengths)
-
-
-def decoder_for(model, params) -> Decoder:
-    """A `Decoder` from the command line's arguments: a model file and a result or
-    parameter file."""
-    if not isinstance(params, (str, Path)):
-        raise FabdslError("--params needs the path of a result or parameter file")
-    return Decoder(model, params)

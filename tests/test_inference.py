@@ -462,3 +462,19 @@ def test_fused_viterbi_is_the_array_viterbi():
     sim = fd.simulate(model, "examples/paper_synthetic.truth.json", n=2, T=5, seed=0)
     truth = Decoder(model, "examples/paper_synthetic.truth.json")
     assert fused_viterbi(truth, truth.data(sim)) is None
+
+
+def test_without_numba_the_numpy_path_gives_the_same_decoding(monkeypatch):
+    """Filter, smoother (the engine's numpy forward-backward) and Viterbi without numba,
+    against the compiled ones, on a model with actions and ragged lengths."""
+    from fabdsl.engine import fb_compiled
+
+    model = fd.load_model("models/paper_synthetic.py")
+    sim = fd.simulate(model, "examples/paper_synthetic.truth.json", n=5, T=30, seed=4)
+    sim["lengths"] = np.array([30, 12, 1, 29, 7])
+    decoder = Decoder(model, "examples/paper_synthetic.truth.json")
+    compiled = decoder.decode(sim)
+    monkeypatch.setattr(fb_compiled, "available", lambda: False)
+    plain = decoder.decode(sim)
+    for key, value in compiled.arrays().items():
+        np.testing.assert_allclose(plain.arrays()[key], value, rtol=1e-12, atol=1e-12)
