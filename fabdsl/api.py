@@ -31,7 +31,20 @@ from .simulate import simulate as _simulate
 
 
 def load_model(path_or_model: str | Path | Model) -> CompiledModel:
-    """Compile a model file (Python code, executed) or an `fd.Model` declaration."""
+    """Compile a model file (Python code, executed) or an `fd.Model` declaration.
+
+    Parameters
+    ----------
+    path_or_model
+        A model file path (its code runs: load only files you trust), an `fd.Model`, or a
+        compiled model (returned as it is).
+
+    Returns
+    -------
+    CompiledModel
+        The checked declaration with its compiled families (`describe()` is what
+        ``fabdsl check`` prints).
+    """
     if isinstance(path_or_model, CompiledModel):
         return path_or_model
     if isinstance(path_or_model, Model):
@@ -42,19 +55,41 @@ def load_model(path_or_model: str | Path | Model) -> CompiledModel:
 def load_data(path_or_arrays, model) -> Dataset:
     """Read a data file (or a dict of arrays) and validate it against the model.
 
-    A list of files is a data set in shards: each is validated (errors name the file)
-    and their sequences are taken in order."""
+    Parameters
+    ----------
+    path_or_arrays
+        A data file path (.npz); a list of paths, a data set in shards (each is validated,
+        errors name the file, and their sequences are taken in order); a dict of arrays
+        with the data file's keys; a `Dataset` (returned as it is); or `fd.Sequences`.
+    model
+        A model file path, an `fd.Model` or a compiled model.
+
+    Returns
+    -------
+    Dataset
+        The sequences padded to the longest, with their lengths.
+    """
     model = load_model(model)
     if isinstance(path_or_arrays, Dataset):
         return path_or_arrays
+    if hasattr(path_or_arrays, "dataset") and isinstance(path_or_arrays.dataset, Dataset):
+        return path_or_arrays.dataset  # fd.Sequences
     if isinstance(path_or_arrays, dict):
         return dataset_from_arrays(model, path_or_arrays)
+    if isinstance(path_or_arrays, np.ndarray):
+        raise FabdslError(
+            f"data given as a numpy array of shape {path_or_arrays.shape}; give a dict of "
+            f"arrays such as {{'observations': array}} (with 'actions', 'lengths', ... as "
+            f"the model needs: docs/file-formats.md), a data file path or a Dataset")
     if isinstance(path_or_arrays, (list, tuple)):
         paths = _shard_paths(path_or_arrays)
         if len(paths) == 1:
             return _load_data(paths[0], model)
         parts = [_load_data(p, model) for p in paths]
         return concatenate(parts, f"data files {', '.join(map(str, paths))}")
+    if not isinstance(path_or_arrays, (str, Path)):
+        raise FabdslError(f"data must be a data file path, a list of them, a dict of arrays "
+                          f"or a Dataset, got {type(path_or_arrays).__name__}")
     return _load_data(path_or_arrays, model)
 
 
@@ -70,7 +105,7 @@ def _shard_paths(paths) -> list:
 
 def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-        moves: bool = True, progress: Callable | None = None, dask=None,
+        moves: bool = True, progress: Callable | bool | None = None, dask=None,
         **options) -> FitResult:
     """Fit by FABPS and select the number of states.
 
@@ -79,7 +114,8 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     model
         A model file path, an `fd.Model` or a compiled model.
     data
-        A data file path, a dict of arrays, or a `Dataset`.
+        A data file path, a list of shard paths, a dict of arrays, a `Dataset` or
+        `fd.Sequences` (a numpy array is refused: give ``{"observations": array}``).
     criterion
         ``wfic`` (reward-weighted, default), ``fic`` (all weights 1) or ``ml`` (no penalty,
         fixed K: plain EM); or a baseline: ``bic`` (`fabdsl.baselines.fit_bic`) or ``cv``
@@ -90,17 +126,53 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     restarts
         Independent seeded starts; the best final criterion is kept.
     seed
-        Seed of every random choice; recorded in the result.
+        Seed of every random choice (an integer of at least 0); recorded in the result.
+    max_iter
+        Iterations of each FAB path at most (a path that reaches it is reported as not
+        converged).
+    tol
+        A path has converged when the criterion changes by at most `tol` times its value
+        from one iteration to the next.
     moves
-        Delete and merge moves after each converged FAB path (spec §4).
+        Delete (and, with ``merge=True``, merge) moves after each converged FAB path
+        (spec §4).
     progress
-        Called with the current path state after every iteration.
+        True: a progress line on stderr (elapsed time, restart r of R, the best criterion
+        so far), whose last line is the selected model; or a callable, called with the
+        current path state after every iteration; None or False: nothing.
     dask
         A Dask scheduler address or `distributed.Client`: `data` is then one or more .npz
         files (shards of sequences) that the workers read, and the E-step and the M-step's
         sums run beside the data (`fabdsl.engine.backend`); the result equals the local
         fit up to the order of additions. Needs the `dask` extra.
+    **options
+        The other fields of `fabdsl.engine.options.FitOptions`: ``merge``, ``init``
+        (``auto``, ``kmeans``, ``random``), ``jobs`` (processes), ``kernel`` (``auto``,
+        ``compiled``, ``numpy``, ``fused``), ``shrink_threshold``, ``screen_iter``,
+        ``finalists``, ``search_tol``; and the baselines' ``k_range``, ``j_range``,
+        ``folds``. An unknown name is a `FabdslError` listing the known ones.
+
+    Returns
+    -------
+    FitResult
+        The selected model, its criterion and trace, and the training posterior ``q``
+        (None for a fit on a Dask cluster, where it stays with the workers).
     """
+    if progress is True:  # a progress line on stderr, ending with the selected model
+        from .progress import Progress
+
+        line = Progress(restarts=restarts)
+        try:
+            result = fit(model, data, criterion=criterion, max_states=max_states,
+                         restarts=restarts, seed=seed, max_iter=max_iter, tol=tol, moves=moves,
+                         progress=line, dask=dask, **options)
+        except BaseException:
+            line.close()
+            raise
+        line.finish(result)
+        return result
+    if progress is False:
+        progress = None
     model = load_model(model)
     if dask is not None:
         if criterion in ("bic", "cv"):
@@ -227,8 +299,31 @@ def _weights_info(model, engine: Engine) -> dict:
 
 def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
              record_rewards: bool = False, source: str = "parameters") -> dict[str, np.ndarray]:
-    """Simulate n sequences of T steps; `params` (a dict or a file path) as in a truth or
-    result file; `source` names a dict's origin in error messages."""
+    """Simulate sequences from a model with given parameters (the expert sees the state:
+    a_t ~ π_{s_t}).
+
+    Parameters
+    ----------
+    model
+        A model file path, an `fd.Model` or a compiled model.
+    params
+        The parameters: a dict, or the path of a truth (parameter) or result file.
+    n, T
+        Sequences and steps per sequence, both at least 1.
+    seed
+        Seed of every draw (an integer of at least 0).
+    record_rewards
+        Also return the rewards of the true states under ``rewards`` (a model with a
+        reward expression).
+    source
+        A dict's origin, named in error messages.
+
+    Returns
+    -------
+    dict of arrays
+        The data file's keys: ``observations``, ``actions`` (with an action), ``states``
+        (indices into the model's declared values) and ``rewards`` if asked for.
+    """
     model = load_model(model)
     if isinstance(params, (str, Path)):
         source = f"parameters file {params}"
@@ -241,44 +336,5 @@ def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
     return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards)
 
 
-class FABPS:
-    """Estimator-style interface (scikit-learn conventions): ``FABPS(model).fit(data)``.
-
-    Fitted attributes end with an underscore: ``n_states_``, ``wfic_``, ``history_``,
-    ``parameters_``, ``result_``.
-    """
-
-    def __init__(self, model, criterion: str = "wfic", max_states: int | None = None,
-                 restarts: int = 3, seed: int = 0, max_iter: int = 300, tol: float = 1e-7,
-                 moves: bool = True, **options):
-        self.model = model
-        self.criterion = criterion
-        self.max_states = max_states
-        self.restarts = restarts
-        self.seed = seed
-        self.max_iter = max_iter
-        self.tol = tol
-        self.moves = moves
-        self.options = options
-
-    def fit(self, data, progress: Callable | None = None) -> FABPS:
-        """Fit on `data` (a path, a dict of arrays or a `Dataset`); returns self."""
-        result = fit(self.model, data, criterion=self.criterion, max_states=self.max_states,
-                     restarts=self.restarts, seed=self.seed, max_iter=self.max_iter,
-                     tol=self.tol, moves=self.moves, progress=progress, **self.options)
-        self.result_ = result
-        self.n_states_ = result.n_states
-        self.wfic_ = result.wfic
-        self.history_ = result.history
-        self.parameters_ = result.parameters()
-        return self
-
-    def _fitted(self) -> FitResult:
-        if not hasattr(self, "result_"):
-            raise FabdslError("This FABPS instance is not fitted yet; call fit(data) first")
-        return self.result_
-
-    def score(self, data) -> float:
-        """Observed-data log-likelihood of `data` under the fitted model."""
-        result = self._fitted()
-        return result.log_likelihood(load_data(data, result.model))
+# the estimator lives in its own module; `fabdsl.api.FABPS` stays its name here too
+from .estimator import FABPS  # noqa: E402, F401  (imports this module: last)

@@ -1,5 +1,5 @@
-"""The ``fabdsl`` command line: fit, simulate, check, evaluate. A thin layer over
-`fabdsl.api`, `fabdsl.agent` and `fabdsl.baselines`.
+"""The ``fabdsl`` command line: fit, simulate, decode, evaluate, plot, check. A thin layer
+over `fabdsl.api`, `fabdsl.inference`, `fabdsl.agent` and `fabdsl.baselines`.
 
 This module imports only the standard library at first: `main` installs the interrupt
 handler (`fabdsl.interrupt`) before numpy, sympy and numba are imported, so that a Ctrl-C
@@ -12,13 +12,13 @@ import argparse
 import io
 import json
 import sys
-import time
 import warnings
 from pathlib import Path
 
 from . import __version__, interrupt
 from .errors import FabdslError, FabdslWarning
 from .io.atomic import check_target, write_atomic
+from .progress import Progress
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -152,57 +152,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the evaluation (.json)")
     p.set_defaults(run=run_evaluate)
 
-    p = sub.add_parser("plot", help="draw a result's criterion trace and policies (PNG files; "
-                                    "needs matplotlib: pip install 'fabdsl[plot]')")
+    p = sub.add_parser("plot", help="draw a result's criterion trace, transitions and densities "
+                                    "(PNG files; needs matplotlib: pip install 'fabdsl[plot]')")
     p.add_argument("result", metavar="RESULT", help="result file (.json) of fabdsl fit")
     p.add_argument("--truth", metavar="TRUTH",
                    help="truth file whose policies are drawn beside the fitted ones")
     p.add_argument("--out", default=".", metavar="DIR",
-                   help="folder for trace.png and policies.png (default: the current one)")
+                   help="folder for the PNG files (default: the current one)")
     p.add_argument("--data", metavar="DATA",
-                   help="also draw one sequence of this data file with its filtered belief "
-                        "(sequence.png); needs --model")
-    p.add_argument("--model", metavar="MODEL", help="model file RESULT was fitted with")
+                   help="also draw one sequence of this data file with its smoothed "
+                        "posterior (posterior.png) and, for a model with actions, the "
+                        "agent's filtered belief (sequence.png); needs --model")
+    p.add_argument("--model", metavar="MODEL",
+                   help="model file RESULT was fitted with: the policy and observation "
+                        "densities of any family (policies.png, observations.png)")
     p.add_argument("--sequence", type=int, default=0, metavar="I",
                    help="with --data: the sequence to draw (default 0)")
     p.set_defaults(run=run_plot)
+
+    p = sub.add_parser("decode",
+                       help="filter, smooth and Viterbi-decode data with a result's (or known) "
+                            "parameters")
+    p.add_argument("model", metavar="MODEL", help="model file (.py)")
+    p.add_argument("data", metavar="DATA", nargs="+",
+                   help="data file (.npz), or several: shards of sequences, taken in order")
+    p.add_argument("--params", required=True, metavar="JSON",
+                   help="a result file of fabdsl fit, or a parameter file as simulate reads")
+    p.add_argument("--out", "-o", required=True, metavar="DECODED",
+                   help="output .npz: filtered, smoothed, map_states, map_log_prob, "
+                        "log_likelihood, state_values")
+    p.set_defaults(run=run_decode)
 
     p = sub.add_parser("check", help="compile a model and print what was derived")
     p.add_argument("model", metavar="MODEL")
     p.set_defaults(run=run_check)
     return parser
-
-
-class Progress:
-    """One status line on stderr: rewritten in place on a terminal, else every 10 s."""
-
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
-        self.every = 0.2 if self.tty else 10.0
-        self.last = 0.0
-        self.shown = False
-
-    def __call__(self, state) -> None:
-        now = time.monotonic()
-        if now - self.last < self.every:
-            return
-        self.last = now
-        moves = sum(1 for h in state.history if h.get("event") == "move")
-        stage = state.history[-1].get("stage", "") if state.history else ""
-        line = (f"{stage:<30} iter {state.n_iter:>4}  K={state.K:<2} "
-                f"criterion {state.wfic:>14.3f}  accepted moves {moves}")
-        if self.tty:
-            self.stream.write("\r" + line)
-            self.shown = True
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.shown:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 def run_fit(args) -> int:
@@ -221,14 +205,17 @@ def run_fit(args) -> int:
     extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}
     if args.dask:
         extra["dask"] = args.dask
-    progress = None if args.quiet else Progress()
+    progress = None if args.quiet else Progress(restarts=args.restarts)
     try:
         result = api.fit(model, data, criterion=args.criterion, max_states=args.max_states,
                          restarts=args.restarts, seed=args.seed, max_iter=args.max_iter,
                          tol=args.tol, moves=not args.no_moves, progress=progress, **extra)
-    finally:
+    except BaseException:
         if progress is not None:
             progress.close()
+        raise
+    if progress is not None:
+        progress.finish(result)  # the last line is the selected model
     if args.out:
         result.save(args.out, reproducible=args.reproducible, inputs=inputs)
     if not args.quiet:
@@ -312,6 +299,34 @@ def run_simulate(args) -> int:
     return 0
 
 
+def run_decode(args) -> int:
+    import numpy as np
+
+    from . import api
+    from .inference import Decoder
+
+    inputs = [("model file", args.model), ("parameters file", args.params)] + \
+        [("data file", d) for d in args.data]
+    check_target(args.out, "decoded file", inputs)
+    model = api.load_model(args.model)
+    decoder = Decoder(model, args.params)
+    data = api.load_data(args.data, model)
+    decoded = decoder.decode(data)
+    buf = io.BytesIO()
+    np.savez(buf, **decoded.arrays())
+    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="decoded file",
+                 inputs=inputs)
+    print(f"decoded {data.n_sequences} sequences ({data.n_steps} steps) with {decoder.label}")
+    print(f"log-likelihood {decoded.log_likelihood.sum():.2f}   MAP path log-probability "
+          f"{decoded.map_log_prob.sum():.2f}   states {_values(decoded.state_values)}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _values(values) -> str:
+    return ", ".join(f"{v:g}" for v in values)
+
+
 def run_plot(args) -> int:
     from . import api, plot  # matplotlib only when plotting
 
@@ -320,32 +335,67 @@ def run_plot(args) -> int:
     out = Path(args.out)
     if not out.is_dir():
         raise FabdslError(f"--out {out}: no such folder")
-    if (args.data is None) != (args.model is None):
-        raise FabdslError("--data and --model go together: the sequence plot needs the model "
-                          "the result was fitted with")
+    if args.data is not None and args.model is None:
+        raise FabdslError("--data needs --model: the sequence plots need the model the result "
+                          "was fitted with")
     inputs = [("result file", args.result), ("truth file", args.truth),
               ("data file", args.data), ("model file", args.model)]
-    names = ["trace.png", "policies.png"] + (["sequence.png"] if args.data else [])
-    for name in names:
+    model = api.load_model(args.model) if args.model else None
+    drawings = _plot_drawings(plot, result, truth, model, args)
+    for name, _ in drawings:
         check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
     figures = []
     with _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
                                                     if args.truth else "")):
-        fig, ax = plot.new_figure()
-        plot.plot_trace(result, ax=ax)
-        figures.append((fig, out / "trace.png"))
-        fig, ax = plot.new_figure()
-        plot.plot_policies(result, truth, ax=ax)
-        figures.append((fig, out / "policies.png"))
-        if args.data is not None:
-            fig = plot.plot_sequence(result, args.data, i=args.sequence,
-                                     model=api.load_model(args.model))
-            figures.append((fig, out / "sequence.png"))
+        for name, draw in drawings:
+            figures.append((draw(), out / name))
     for fig, path in figures:
         plot.save_figure(fig, path, inputs=inputs)
         print(f"wrote {path}")
     return 0
+
+
+def _plot_drawings(plot, result: dict, truth, model, args) -> list:
+    """(file name, function returning the figure) of every figure `plot` draws: the trace
+    and the transitions always; with the model, each state's policy and observation
+    densities from the compiled log-densities (any family), else the policy from the
+    file's loc and scale where it has them; with data, the smoothed posterior of one
+    sequence and, for a model with actions, the agent's filtered belief."""
+    def on_axes(draw):
+        def make():
+            fig, ax = plot.new_figure()
+            draw(ax)
+            return fig
+        return make
+
+    out = [("trace.png", on_axes(lambda ax: plot.plot_trace(result, ax=ax))),
+           ("transitions.png", lambda: plot.plot_transitions(result))]
+    if model is not None:
+        for name, role, fam in (("policies.png", "policy", model.policy),
+                                ("observations.png", "observation", model.observation)):
+            if fam is None:
+                continue
+            reason = plot.undrawable(fam)
+            if reason is not None:
+                print(f"no {name}: the {role} family is not drawn: {reason}")
+                continue
+            out.append((name, on_axes(lambda ax, role=role: plot.plot_densities(
+                result, role, model, truth, ax=ax))))
+    elif any("loc" in (s.get("policy") or {}) or "components" in (s.get("policy") or {})
+             for s in result.get("states", [])):
+        out.append(("policies.png", on_axes(lambda ax: plot.plot_policies(result, truth,
+                                                                          ax=ax))))
+    else:
+        print("no policies.png: the result has no Normal or Laplace policy to draw from the "
+              "file alone; give --model MODEL to draw any family's densities")
+    if args.data is not None:
+        out.append(("posterior.png", lambda: plot.plot_posterior(
+            result, args.data, i=args.sequence, model=model)))
+        if model.policy is not None:
+            out.append(("sequence.png", lambda: plot.plot_sequence(
+                result, args.data, i=args.sequence, model=model)))
+    return out
 
 
 class _Malformed:

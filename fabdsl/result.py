@@ -14,7 +14,6 @@ from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
 from .guards import check_finite_result
 from .io.atomic import write_atomic
-from .io.data import Dataset, dataset_from_arrays, load_data
 from .io.params import params_to_json
 
 FORMAT_VERSION = 1
@@ -83,21 +82,110 @@ class FitResult:
         return self.q.sum(axis=(0, 1)) if self.q is not None else self.occupancy_sums
 
     def log_likelihood(self, data=None) -> float:
-        """Observed-data log-likelihood of the fitted model on `data` (default: training data)."""
+        """Observed-data log-likelihood of the fitted model.
+
+        Parameters
+        ----------
+        data
+            None (the training data's, as the fit computed it), or a data file path, a list
+            of shard paths, a dict of arrays, a `Dataset` or `fd.Sequences`, validated as
+            `fd.load_data` does (a numpy array is a `FabdslError`).
+
+        Returns
+        -------
+        float
+            log p(data) under the fitted parameters, unweighted and unpenalised.
+        """
         if data is None:
             return self.train_log_likelihood
-        if isinstance(data, dict):
-            data = dataset_from_arrays(self.model, data)
-        elif not isinstance(data, Dataset):
-            data = load_data(data, self.model)
-        return model_log_likelihood(self.model, data, self.states, self.params)
+        from .api import load_data as load  # every kind of data, as fd.load_data takes it
+
+        return model_log_likelihood(self.model, load(data, self.model), self.states,
+                                    self.params)
+
+    # ---- inference with the fitted parameters (fabdsl.inference: no FAB factors) ----------
+    def decoder(self):
+        """A `fabdsl.inference.Decoder` with this fit's parameters."""
+        from .inference import Decoder
+
+        return Decoder(self)
+
+    def filter(self, data) -> np.ndarray:
+        """Filtered posteriors p(s_t | data up to t) on `data` (a path, dict or
+        `Dataset`): (n, T, K), zero past each length. Plain HMM/POMDP inference with the
+        fitted parameters, no FAB factors (`fabdsl.inference.Decoder.filter`)."""
+        return self.decoder().filter(data)
+
+    def smooth(self, data) -> np.ndarray:
+        """Smoothed posteriors p(s_t | the whole sequence) on `data`: (n, T, K), zero past
+        each length (`fabdsl.inference.Decoder.smooth`)."""
+        return self.decoder().smooth(data)
+
+    def viterbi(self, data) -> tuple[np.ndarray, np.ndarray]:
+        """The MAP state path of each sequence of `data` and its log-probability: path
+        (n, T) of 0-based indices into `state_values` (-1 past a length), log p(path,
+        data) (n,) (`fabdsl.inference.Decoder.viterbi`)."""
+        return self.decoder().viterbi(data)
+
+    def score_samples(self, data) -> np.ndarray:
+        """log p(data) of each sequence of `data`: (n,), summing to
+        ``log_likelihood(data)`` (`fabdsl.inference.Decoder.score_samples`)."""
+        return self.decoder().score_samples(data)
+
+    def decode(self, data):
+        """Filter, smoother, Viterbi path and scores of `data` at once: a
+        `fabdsl.inference.Decoding` (what ``fabdsl decode`` writes)."""
+        return self.decoder().decode(data)
+
+    def predict_action(self, data):
+        """The deployed agent's next-action distribution at every step of `data`: a
+        `fabdsl.inference.ActionForecast` (`fabdsl.inference.Decoder.predict_action`)."""
+        return self.decoder().predict_action(data)
+
+    def sample(self, n: int, T: int, seed: int = 0) -> dict:
+        """Simulate `n` sequences of `T` steps from the fitted model (seeded by `seed`):
+        the data file's arrays, ``states`` as indices into `state_values`."""
+        return self.decoder().sample(n, T, seed)
+
+    # ---- pickling: the model travels as its source, never as generated functions -----------
+    def __getstate__(self) -> dict:
+        from .persist import model_reference
+
+        state = dict(self.__dict__)
+        state["model"] = model_reference(self.model)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        from .persist import rebuild_model
+
+        state = dict(state)
+        state["model"] = rebuild_model(state["model"])
+        self.__dict__.update(state)
 
     def parameters(self) -> dict:
-        """`states`, `transition` and `initial` as in the result file."""
+        """The fitted parameters as in the result file.
+
+        Returns
+        -------
+        dict
+            ``states`` (one object per state: value, occupancy, each family's free
+            parameters), ``transition`` and ``initial`` (docs/file-formats.md).
+        """
         return params_to_json(self.model, self.states, self.params, self.occupancy)
 
     def to_dict(self, reproducible: bool = False) -> dict:
-        """The result file's object; `reproducible` leaves out `RUN_DEPENDENT`."""
+        """The result file's object.
+
+        Parameters
+        ----------
+        reproducible
+            Leave out the fields that differ between identical runs (`RUN_DEPENDENT`).
+
+        Returns
+        -------
+        dict
+            What `save` writes as JSON (non-finite numbers as None).
+        """
         out = {
             "format_version": FORMAT_VERSION,
             "fabdsl_version": __version__,
@@ -131,17 +219,30 @@ class FitResult:
 
         Parameters
         ----------
+        path
+            The result file (.json) to write.
         reproducible
             Leave out the fields that differ between identical runs (`RUN_DEPENDENT`).
         inputs
             ``(description, path)`` of the files the fit read; `path` may not be one of
             them (`fabdsl.io.atomic.check_target`).
+
+        Returns
+        -------
+        None
         """
         text = json.dumps(self.to_dict(reproducible), indent=1)
         write_atomic(path, lambda fh: fh.write(text.encode()), what="result file",
                      inputs=inputs)
 
     def summary(self) -> str:
+        """The text ``fabdsl fit`` prints: the selection, each state's parameters, the
+        transition and the accepted moves (and a baseline's grid).
+
+        Returns
+        -------
+        str
+        """
         d = self.data_info
         lines = [
             f"model {self.model.name!r}, criterion {self.criterion}, seed {self.seed}, "
@@ -233,13 +334,27 @@ def _finite(obj):
 
 
 def model_log_likelihood(compiled, data, states, params) -> float:
-    """Observed-data log-likelihood of `data` under the given parameters."""
+    """Observed-data log-likelihood of `data` (a `Dataset`) under the given parameters
+    (`states` indices into the model's values, `params` the internal arrays): a float."""
     engine = Engine(compiled.bind(data), FitOptions(criterion="ml"))
     return engine.log_likelihood(PathState(np.asarray(states), params, None))
 
 
 def read_result(path: str | Path, what: str = "result file") -> dict:
-    """The JSON object of a result file (or of a parameters file, `what` says which)."""
+    """The JSON object of a result file (or of a parameters file).
+
+    Parameters
+    ----------
+    path
+        The file to read.
+    what
+        What the file is, in error messages (``"result file"``, ``"parameters file"``).
+
+    Returns
+    -------
+    dict
+        The file's object; it must have ``states`` (else a `FabdslError`).
+    """
     path = Path(path)
     try:
         obj = json.loads(path.read_text(encoding="utf-8"))
