@@ -17,7 +17,7 @@ The per-step log-densities come from the engine (`fabdsl.engine.fabps.Engine.
 emission_logs`), so whatever emissions a model declares (plain families, mixtures, user
 families) are evaluated by their compiled log-density; smoothing runs the engine's
 compiled forward-backward kernel when numba is installed (its numpy forward-backward
-otherwise), and the filter and Viterbi the recursions of `fabdsl.inference_kernels`.
+otherwise), and the filter and Viterbi the recursions of `fabdsl.engine.decoding`.
 Every array is (n, T, ...) over sequences padded to the longest: zero (or -1 for state
 indices) past a sequence's length.
 """
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import inference_kernels as kern
+from .engine import decoding as kern
 from .errors import FabdslError
 
 __all__ = ["ActionForecast", "Decoder", "Decoding"]

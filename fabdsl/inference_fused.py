@@ -5,7 +5,7 @@ the (n, T, K) log-density array is never written, which on long data is half the
 
 The family's generated scalar function ``logpdf(xs, t, coef, k)`` (its source and its
 per-state coefficients) comes from `fabdsl.compiler.fused.fused_functions`, the same one
-the fused E-step calls; the recursions are `fabdsl.inference_kernels`'s, generated here
+the fused E-step calls; the recursions are `fabdsl.engine.decoding`'s, generated here
 as a module with that function's source inlined into them, kept on disk beside the fused
 kernels so that numba's cache serves them in the next process
 (`fabdsl.engine.fb_modules`). The results are the array path's up to
@@ -19,7 +19,7 @@ import threading
 
 import numpy as np
 
-from . import inference_kernels as kern
+from .engine import decoding as kern
 
 # From this many steps `Decoder.viterbi` takes the fused pass, where the model allows: below,
 # the array's evaluation costs less than a first compile would

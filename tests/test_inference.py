@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 import fabdsl as fd
-from fabdsl import inference_kernels as kern
+from fabdsl.engine import decoding as kern
 from fabdsl.inference import Decoder
 
 

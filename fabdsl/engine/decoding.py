@@ -32,7 +32,7 @@ _compiled: dict = {}
 
 def numba_available() -> bool:
     """Whether numba can be imported (a broken install counts as absent)."""
-    from .engine import fb_compiled
+    from . import fb_compiled
 
     return fb_compiled.available()
 
