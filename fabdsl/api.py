@@ -39,11 +39,16 @@ def load_model(path_or_model: str | Path | Model) -> CompiledModel:
     return load_model_file(path_or_model)
 
 
-def load_data(path_or_arrays, model) -> Dataset:
-    """Read a data file (or a dict of arrays) and validate it against the model.
+def load_data(path_or_arrays, model, *, sequence: str | None = None,
+              order: str | None = None) -> Dataset:
+    """Read a data file (or a dict of arrays, or a pandas DataFrame) and validate it
+    against the model.
 
     A list of files is a data set in shards: each is validated (errors name the file)
-    and their sequences are taken in order."""
+    and their sequences are taken in order. A table (``.csv``, ``.tsv``, ``.parquet`` or
+    a DataFrame, the ``tables`` extra) is in long format, one row per step: `sequence`
+    names its column of sequence ids (None: one sequence) and `order` the column that
+    orders the steps (None: the rows' order); see docs/file-formats.md."""
     model = load_model(model)
     if isinstance(path_or_arrays, Dataset):
         return path_or_arrays
@@ -52,10 +57,10 @@ def load_data(path_or_arrays, model) -> Dataset:
     if isinstance(path_or_arrays, (list, tuple)):
         paths = _shard_paths(path_or_arrays)
         if len(paths) == 1:
-            return _load_data(paths[0], model)
-        parts = [_load_data(p, model) for p in paths]
+            return _load_data(paths[0], model, sequence, order)
+        parts = [_load_data(p, model, sequence, order) for p in paths]
         return concatenate(parts, f"data files {', '.join(map(str, paths))}")
-    return _load_data(path_or_arrays, model)
+    return _load_data(path_or_arrays, model, sequence, order)
 
 
 def _shard_paths(paths) -> list:
@@ -64,7 +69,7 @@ def _shard_paths(paths) -> list:
         raise FabdslError("no data files given")
     bad = [p for p in paths if not isinstance(p, (str, Path))]
     if bad:
-        raise FabdslError(f"data shards must be .npz file paths, got {type(bad[0]).__name__}")
+        raise FabdslError(f"data shards must be file paths, got {type(bad[0]).__name__}")
     return paths
 
 
@@ -124,8 +129,9 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     outcome = run_search(engine)
     log_lik = engine.log_likelihood(outcome.best)
     return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
-                   {"source": data.source, "n_sequences": data.n_sequences,
-                    "n_steps": data.n_steps, "max_length": data.max_length},
+                   {"source": str(data.source), "n_sequences": data.n_sequences,
+                    "n_steps": data.n_steps, "max_length": data.max_length,
+                    **({"categories": data.categories} if data.categories else {})},
                    q=engine.posterior_array(outcome.best.q))
 
 

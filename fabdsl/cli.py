@@ -82,7 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit a model to data and select the number of states")
     p.add_argument("model", metavar="MODEL", help="model file (.py)")
     p.add_argument("data", metavar="DATA", nargs="+",
-                   help="data file (.npz), or several: shards of sequences, taken in order")
+                   help="data file (.npz, or a long table: .csv, .tsv, .parquet), or "
+                        "several: shards of sequences, taken in order")
+    p.add_argument("--sequence", metavar="COLUMN",
+                   help="a table's column of sequence ids (default: the table is one "
+                        "sequence)")
+    p.add_argument("--order", metavar="COLUMN",
+                   help="a table's column that orders the steps of a sequence (default: "
+                        "the rows' order)")
     p.add_argument("--out", "-o", metavar="RESULT", help="write the result file (.json)")
     p.add_argument("--max-states", type=int, metavar="K", help="start from K states")
     p.add_argument("--criterion", choices=["wfic", "fic", "ml", "bic", "cv"], default="wfic",
@@ -207,15 +214,20 @@ class Progress:
 
 def run_fit(args) -> int:
     from . import api, guards
+    from .io.tables import is_table_path
 
     if args.max_states is not None and args.max_states < 1:
         raise FabdslError(f"--max-states {args.max_states}: expected an integer of at least 1")
     inputs = [("model file", args.model)] + [("data file", d) for d in args.data]
     if args.out:
         check_target(args.out, "result file", inputs)
+    if args.dask and (args.sequence or args.order or any(map(is_table_path, args.data))):
+        raise FabdslError("--dask reads .npz shards on the workers; convert a table to "
+                          ".npz shards first, or fit it without --dask")
     model = api.load_model(args.model)
     # on a cluster the workers read the shards; here they are read and checked at once
-    data = args.data if args.dask else api.load_data(args.data, model)
+    data = args.data if args.dask else api.load_data(args.data, model, sequence=args.sequence,
+                                                     order=args.order)
     if not args.dask:
         guards.check_fit_memory(model, data, args.max_states)
     extra = {**_baseline_options(args), "jobs": args.jobs, "kernel": args.kernel}

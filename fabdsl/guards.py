@@ -40,10 +40,13 @@ def check_scale(values: np.ndarray, mask: np.ndarray, source: str, key: str) -> 
     with np.errstate(invalid="ignore"):
         big = (np.abs(values) > MAX_ABS_VALUE).any(axis=-1) & mask
     if big.any():
+        from .io.tables import key_name, place
+
         i, t = np.argwhere(big)[0]
         worst = np.nanmax(np.abs(values[i, t]))
         raise DataError(
-            f"{source}: '{key}' at sequence {i}, step {t} is {worst:.3g} in magnitude "
+            f"{source}: {key_name(source, key)} at {place(source, i, t)} is {worst:.3g} in "
+            f"magnitude "
             f"({int(big.sum())} such steps); values beyond {MAX_ABS_VALUE:.0e} overflow "
             f"when squared and summed: rescale the data (divide by a constant)"
         )

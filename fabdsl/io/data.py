@@ -13,6 +13,15 @@ import numpy as np
 
 from ..errors import DataError, FabdslWarning
 from ..guards import check_scale
+from .tables import (
+    CSV_SUFFIXES,
+    arrays_from_table,
+    is_dataframe,
+    is_table_path,
+    key_name,
+    place,
+    read_table,
+)
 
 KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed")
 
@@ -30,6 +39,8 @@ class Dataset:
     states : (n, T) int or None (true states of simulated data; never read by fit)
     source : where the data came from, for messages
     features : (n, T, F) float or None: the columns declared with ``model.features``
+    categories : table column -> its category labels, in the order of the integers they
+        were mapped to (only for a table with strings in a discrete column)
     """
 
     observations: np.ndarray
@@ -39,6 +50,7 @@ class Dataset:
     states: np.ndarray | None = None
     source: str = "<arrays>"
     features: np.ndarray | None = None
+    categories: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_sequences(self) -> int:
@@ -83,9 +95,17 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
         return np.concatenate([np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2),
                                       constant_values=fill) for a in arrays])
 
+    categories = {}
+    for p in parts:
+        for column, labels in p.categories.items():
+            if categories.setdefault(column, labels) != labels:
+                raise DataError(f"{source}: column {column!r} maps its labels differently "
+                                f"in {p.source} ({labels}) than in an earlier shard "
+                                f"({categories[column]}); declare the labels in the "
+                                f"space, fd.Discrete(n, labels=...)")
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
-                   stack("states", 0), source, stack("features", 0.0))
+                   stack("states", 0), source, stack("features", 0.0), categories)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -158,9 +178,52 @@ def _sniff(path: Path) -> str:
     return f"not an .npz archive (it starts with bytes {head[:4]!r})"
 
 
-def load_data(path: str | Path, model) -> Dataset:
-    """Read and validate a data file against a declared (or compiled) model."""
+def load_data(path, model, sequence: str | None = None, order: str | None = None) -> Dataset:
+    """Read and validate a data file (or a pandas DataFrame) against a declared (or
+    compiled) model.
+
+    Parameters
+    ----------
+    path
+        An ``.npz`` file, a table file (``.csv``, ``.tsv``, ``.parquet``) or a DataFrame.
+    model
+        The declaration or compiled model the data must fit.
+    sequence, order
+        For a table: the column of sequence ids (None: one sequence) and the column that
+        orders the steps within a sequence (None: the rows' order). Long format: one row
+        per step (`fabdsl.io.tables`).
+    """
+    if is_dataframe(path):
+        return dataset_from_table(model, path, sequence, order, "data frame")
+    if is_table_path(path):
+        first_line = 2 if Path(path).suffix.lower() in CSV_SUFFIXES else None  # the header
+        return dataset_from_table(model, read_table(path), sequence, order,
+                                  f"data file {path}", first_line)
+    for flag, value in (("sequence", sequence), ("order", order)):
+        if value is not None:
+            raise DataError(f"data file {path}: the {flag} column {value!r} applies to a "
+                            f"table (.csv, .tsv, .parquet or a DataFrame); an .npz file holds "
+                            f"padded (n, T) arrays")
     return dataset_from_arrays(model, read_npz(path), source=f"data file {path}")
+
+
+def dataset_from_table(model, df, sequence: str | None, order: str | None,
+                       source: str, first_line: int | None = None) -> Dataset:
+    """Validate a long table (one row per step) against `model`: its columns are matched
+    to the declared names, and the result obeys every rule of the .npz contract."""
+    decl = getattr(model, "declaration", model)
+    table = arrays_from_table(df, decl, sequence, order, source, first_line)
+    if table.ignored:
+        warnings.warn(f"{source}: ignoring column(s) {', '.join(map(repr, table.ignored))}; "
+                      f"the model reads {_read_columns(table)}", FabdslWarning, stacklevel=3)
+    data = dataset_from_arrays(model, table.arrays, source=table.source)
+    data.categories = table.categories
+    return data
+
+
+def _read_columns(table) -> str:
+    cols = [c for cols in table.source.columns.values() for c in cols]
+    return ", ".join(map(repr, cols)) or "no column"
 
 
 def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
@@ -201,7 +264,8 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         bad = ~np.isfinite(rewards) & mask
         if bad.any():
             i, t = np.argwhere(bad)[0]
-            raise DataError(f"{source}: 'rewards' is not finite at sequence {i}, step {t}")
+            raise DataError(f"{source}: {key_name(source, 'rewards')} is not finite at "
+                            f"{place(source, i, t)}")
         check_scale(rewards[..., None], mask, source, "rewards")
         rewards = np.where(mask, rewards, 0.0)
     elif decl.reward_spec == "recorded":
@@ -243,8 +307,9 @@ def _finite_steps(arrays, key, space, shape, mask, source, declared: str) -> np.
     bad = ~np.isfinite(out).all(axis=-1) & mask
     if bad.any():
         i, t = np.argwhere(bad)[0]
-        raise DataError(f"{source}: '{key}' has NaN or infinity at sequence {i}, step {t} "
-                        f"({int(bad.sum())} such steps); {key} must be finite")
+        raise DataError(f"{source}: {key_name(source, key)} has NaN or infinity at "
+                        f"{place(source, i, t)} ({int(bad.sum())} such steps); {key} must "
+                        f"be finite")
     check_scale(out, mask, source, key)
     return out
 
@@ -289,7 +354,8 @@ def _check_finite_or_nan(arr, mask, source, key):
     if bad.any():
         i, t = np.argwhere(bad)[0]
         raise DataError(
-            f"{source}: '{key}' is infinite at sequence {i}, step {t}; use NaN for a missing value"
+            f"{source}: {key_name(source, key)} is infinite at {place(source, i, t)}; use "
+            f"NaN for a missing value"
         )
 
 
@@ -300,6 +366,7 @@ def _check_categories(arr, mask, n_categories, source, key, allow_nan):
     if bad.any():
         i, t = np.argwhere(bad)[0]
         raise DataError(
-            f"{source}: '{key}' at sequence {i}, step {t} is {vals[i, t]:g}; the declared "
+            f"{source}: {key_name(source, key)} at {place(source, i, t)} is "
+            f"{vals[i, t]:g}; the declared "
             f"space is discrete with categories 0 to {n_categories - 1}"
         )
