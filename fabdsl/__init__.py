@@ -53,6 +53,7 @@ _EXPORTS = {
     "Categorical": ".language.families", "Family": ".language.families",
     "Free": ".language.families", "Laplace": ".language.families",
     "Normal": ".language.families", "free": ".language.families",
+    "Poisson": ".language.families",
     "Model": ".language.model", "States": ".language.model", "Weights": ".language.model",
     "Discrete": ".language.spaces", "Real": ".language.spaces",
     "LinearGaussian": ".language.structured", "Mixture": ".language.structured",

@@ -371,12 +371,13 @@ class Backend:
         candidates = self.parts.gather(self.parts.run("subsample", None,
                                                       init.sub_key(key, 1)))
         X = (init.merge_subsamples(candidates) - mean) / sd
-        centres = init.kmeans(X, K, rng)
+        centres = init.kmeans(X, K, rng, iters=0 if method == "spread" else 10)
         scores = (self.parts.total("match_scores", None, states, mean, sd, centres)
                   if init.known_families(self.p) else None)
         order = init.cluster_order(self.p, states, centres, scores)
+        share = (init.SPREAD_SHARE,) if method == "spread" else ()
         return self._posterior(*self.parts.run_split("posterior", None, K, key,
-                                                     (mean, sd, centres, order)))
+                                                     (mean, sd, centres, order, *share)))
 
 
 def split_backend(model, data, options: FitOptions, n_parts: int) -> Backend:

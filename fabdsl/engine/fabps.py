@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FabdslWarning
+from . import init
 from .backend import EStep, Posterior, Weights, local_backend
 from .criterion import PenaltyTerm, fab_scales, penalty_from, shortfall, unsupported
 from .options import CRITERIA, INITS, KERNELS, FitOptions
@@ -369,9 +370,12 @@ class Engine:
         """Initial posterior q(0) and the parameters of one M-step from it."""
         K = self.opt.max_states or len(self.p.values)
         states = np.arange(K)
-        q0 = self.data.initial_q(states, rng, self.init_method(restart))
+        method = self.init_method(restart)
+        q0 = self.data.initial_q(states, rng, method)
         w = self.weights(states, q0)
         params = self.mstep(states, q0, w, None, None)
+        if method == "spread":  # dynamics from q(0) too (`fabdsl.engine.init.spread_start`)
+            params = init.spread_start(self.p, states, self.posterior_array(q0), params)
         return PathState(states, params, q0)
 
     def log_likelihood(self, state: PathState) -> float:

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 SUBSAMPLE = 5000  # steps the k-means centres are found on
+SPREAD_SHARE = 0.99  # the cluster indicator's share of q(0) in a "spread" start
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -163,15 +164,18 @@ def cluster_order(problem, states, centres, scores: np.ndarray | None) -> np.nda
 def posterior(problem, K: int, key: int, first_sequence: int, clusters=None) -> np.ndarray:
     """q(0) of this part: Dirichlet rows, or 0.8 k-means one-hot + 0.2 Dirichlet noise.
 
-    `clusters` is (mean, sd, centres, order) for a k-means start, None for a random one.
+    `clusters` is (mean, sd, centres, order[, share]) for a k-means start (share: of the
+    cluster indicator, default 0.8), None for a random one.
     """
     n, T = problem.mask.shape
     noise = dirichlet_noise(sub_key(key, 2), first_sequence, n, T, K)
     if clusters is None:
         return noise * problem.mask[..., None]
-    mean, sd, centres, order = clusters
+    mean, sd, centres, order, *share = clusters
+    hard = share[0] if share else 0.8  # the cluster indicator's share; the rest is noise
     q = np.zeros((n, T, K))
-    q[problem.mask] = 0.8 * _hard(problem, mean, sd, centres)[:, order] + 0.2 * noise[problem.mask]
+    q[problem.mask] = (hard * _hard(problem, mean, sd, centres)[:, order]
+                       + (1 - hard) * noise[problem.mask])
     return q
 
 
@@ -191,3 +195,33 @@ def initial_posterior(problem, states, rng: np.random.Generator, method: str) ->
               else None)
     order = cluster_order(problem, states, centres, scores)
     return posterior(problem, K, key, 0, (mean, sd, centres, order))
+
+
+def spread_start(problem, states, q: np.ndarray | None, params: dict) -> dict:
+    """The ``spread`` start's dynamics: the transition's first M-step from the pairs of
+    q(0) (q[t-1] q[t]^T, as if the steps were independent given their clusters), and the
+    initial distribution at its own start rather than fitted to the first steps.
+
+    The usual start leaves the transitions uniform, and a learned initial distribution
+    fitted to one sequence's first step is one-hot: measured on the earthquake counts
+    (docs/real-data.md), EM then reached the best K = 4 likelihood from none of 40 k-means
+    starts, and from about one in seven of these. `q` is None for data in shards, which
+    then keep the usual start.
+    """
+    if q is None:
+        return params
+    K = len(states)
+    values = problem.values[states]
+    mask = problem.mask
+    stats = problem.transition.new_stats(K)
+    T = q.shape[1]
+    step = max(1, 2**22 // max(1, q.shape[0] * K * K))  # bounded (n, steps, K, K) blocks
+    for t0 in range(1, T, step):
+        t1 = min(T, t0 + step)
+        xi = q[:, t0 - 1 : t1 - 1, :, None] * q[:, t0:t1, None, :]
+        problem.transition.accumulate(stats, t0, t1, xi * mask[:, t0:t1, None, None])
+    out = dict(params)
+    # one pseudo-count per from-state, spread evenly: no transition starts at zero
+    out["transition"] = problem.transition.mstep(stats + 1.0 / K, values)
+    out["initial"] = problem.initial.init_params(K, states)
+    return out

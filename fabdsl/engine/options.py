@@ -9,7 +9,7 @@ import numpy as np
 from . import fb_compiled
 
 CRITERIA = ("wfic", "fic", "ml")
-INITS = ("auto", "kmeans", "random")
+INITS = ("auto", "kmeans", "random", "spread")
 KERNELS = ("auto", "compiled", "numpy", "fused")
 
 
@@ -33,7 +33,7 @@ class FitOptions:
     screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
     finalists: int = 2  # candidates run to convergence per search round
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
-    init: str = "auto"  # "auto", "kmeans" or "random"; see `init_method`
+    init: str = "auto"  # "auto", "kmeans", "random" or "spread"; see `init_method`
     jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
     # forward-backward: "compiled" (numba, the `fast` extra), "numpy", "fused" (the
     # log-density and M-step statistics inside the compiled pass, for a model with one

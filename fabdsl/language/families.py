@@ -126,6 +126,20 @@ class Laplace(Family):
         return rng.laplace(loc, scale)
 
 
+class Poisson(Family):
+    """Poisson counts: P(x) = rate^x exp(-rate) / x!, x = 0, 1, 2, ... (on `fd.Real()`,
+    whose values must then be counts)."""
+
+    parameters = {"rate": positive}
+    support = None
+
+    def log_density(self, x, rate):
+        return x * sp.log(rate) - rate - sp.loggamma(x + 1)
+
+    def sample(self, rng, rate):
+        return rng.poisson(rate).astype(float)
+
+
 class Categorical(Family):
     """Categorical distribution on a `Discrete(n)` space: P(x = c) = probs[c]."""
 
