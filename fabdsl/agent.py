@@ -158,6 +158,11 @@ class AgentBatch:
         if model.policy is None:
             raise FabdslError(f"agent: model {model.name!r} declares no action, so it cannot act")
         obs = model.observation
+        if getattr(model, "streams", None):
+            raise FabdslError(
+                f"agent: model {model.name!r} declares {len(model.streams) + 1} observation "
+                f"streams; agents read one observation stream in this version"
+            )
         if isinstance(obs, CompiledLinearGaussian):
             raise FabdslError(
                 f"agent: model {model.name!r} has a LinearGaussian observation family, which "

@@ -23,20 +23,22 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     p0 = params["initial"]["probs"]
     s = _categorical(rng, np.broadcast_to(p0, (n, K)))
     hidden = np.zeros((n, T), dtype=np.int64)
-    draws = {f.role: np.zeros((n, T, f.variable.space.width)) for f in fams}
+    # by data key: "observations", "actions" and each further stream's name
+    draws = {f.variable.key: np.zeros((n, T, f.variable.space.width)) for f in fams}
     for t in range(T):
         hidden[:, t] = s
         for i, fam in enumerate(fams):
-            context = {"observation": draws["observation"][:, t]}
-            draws[fam.role][:, t] = fam.sample(rng, values[s], _rows(params["emissions"][i], s),
-                                               context)
+            context = {"observation": draws["observations"][:, t]}
+            draws[fam.variable.key][:, t] = fam.sample(
+                rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
-            act = draws["action"][:, t] if "action" in draws else np.zeros((n, 1))
+            act = draws["actions"][:, t] if "actions" in draws else np.zeros((n, 1))
             s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))
-    out = {"observations": _squeeze(draws["observation"], compiled.observation),
-           "states": states[hidden]}
-    if compiled.policy is not None:
-        out["actions"] = _squeeze(draws["action"], compiled.policy)
+    out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam) for fam in fams}
+    out["states"] = states[hidden]
+    draws = {"observation": draws["observations"], "action": draws.get("actions")}
+    if draws["action"] is None:
+        del draws["action"]
     if record_rewards and compiled.reward_kind == "expression":
         out["rewards"] = _rewards(compiled, values[hidden], draws)
     return out

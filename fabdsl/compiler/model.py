@@ -53,6 +53,7 @@ class CompiledModel:
         self.observation = compile_piece(obs.family, obs, model, f"{where}: observation")
         self.policy = (compile_piece(act.family, act, model, f"{where}: policy")
                        if act is not None else None)
+        self.streams = [self._compile_stream(var) for var in getattr(model, "streams", [])]
         for fam in self.families:
             fam.check_fixed(self.values)
         self._check_transition(act)
@@ -71,9 +72,30 @@ class CompiledModel:
         text = self._source if self._source is not None else self.describe()
         return hashlib.sha256(text.encode()).hexdigest()
 
+    def _compile_stream(self, var):
+        """A further observation stream: a plain family of its own (one per stream)."""
+        where = f"{self.where}: observation stream {var.key!r}"
+        if var.family is None:
+            raise ModelError(f"{where} has no family (model.observe({var.key}, fd.Normal(...)))")
+        if isinstance(var.family, (Mixture, LinearGaussian)):
+            raise ModelError(f"{where}: a further stream takes a plain family such as "
+                             f"fd.Normal(...) or fd.Categorical(); {var.family.name} is "
+                             f"available on the first observation or the policy")
+        return compile_piece(var.family, var, self.declaration, where)
+
     @property
     def families(self) -> list[CompiledFamily]:
-        return [f for f in (self.observation, self.policy) if f is not None]
+        """The emissions' families in the engine's order: observation, policy, streams."""
+        return [f for f in (self.observation, self.policy) if f is not None] + self.streams
+
+    @staticmethod
+    def family_key(fam) -> str:
+        """The key of a family's entry in a state object of a result or truth file:
+        "observation", "policy", or a further stream's name."""
+        if fam.role == "action":
+            return "policy"
+        key = fam.variable.key
+        return "observation" if key == "observations" else key
 
     def _check_transition(self, act):
         spec = self.declaration.transition_spec
@@ -109,6 +131,8 @@ class CompiledModel:
                "global transition": global_trans, "global initial": init.count_expr(K_SYMBOL)}
         if self.policy is not None:
             out["policy"] = self.policy.count
+        for fam in self.streams:
+            out[f"observation {fam.variable.key}"] = fam.count
         return out
 
     def initial_piece(self, n_sequences: int = 1) -> InitialDistribution:
@@ -152,6 +176,8 @@ class CompiledModel:
                  f"(tau {self.weights.tau:g})"]
         for fam in self.families:
             label = "policy" if fam.role == "action" else fam.role
+            if fam in self.streams:
+                label = f"observation stream {fam.variable.key!r}"
             lines.append(f"{label}: {fam.family!r} on {fam.variable.space.describe()}")
             lines.extend(fam.describe_lines())
         counts = self.counts()
@@ -189,6 +215,9 @@ class BoundModel:
         emissions = [compiled.observation.bind(data.observations, self.mask, False, data)]
         if compiled.policy is not None:
             emissions.append(compiled.policy.bind(data.actions, self.mask, True, data))
+        for fam in compiled.streams:
+            emissions.append(fam.bind(_stream_of(data, fam.variable.key), self.mask, False,
+                                      data))
         self.emissions = emissions
         self.transition = compiled.transition_piece(data)
         self.initial = compiled.initial_piece(data.n_sequences)
@@ -274,6 +303,13 @@ class BoundModel:
         if table.size <= SMALL_CACHE:
             self._table_for, self._table = key, table
         return table
+
+
+def _stream_of(data: Dataset, key: str) -> np.ndarray:
+    if key not in data.streams:
+        raise DataError(f"{data.source}: the model declares the observation stream {key!r}, "
+                        f"which these data do not hold")
+    return data.streams[key]
 
 
 def compile_piece(family, variable, model: Model, where: str):

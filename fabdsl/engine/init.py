@@ -51,9 +51,11 @@ def dirichlet_noise(key: int, first_sequence: int, n: int, T: int, K: int) -> np
 
 
 def step_features(problem) -> np.ndarray:
-    """(steps, d) the observation and action of every step inside its sequence."""
+    """(steps, d) the observations (every stream) and action of every step inside its
+    sequence."""
     data = problem.data
-    feats = [data.observations] + ([data.actions] if data.actions is not None else [])
+    feats = [data.observations] + list(getattr(data, "streams", {}).values()) + \
+        ([data.actions] if data.actions is not None else [])
     return np.concatenate([np.nan_to_num(f) for f in feats], axis=-1)[problem.mask]
 
 

@@ -41,6 +41,8 @@ class Dataset:
     features : (n, T, F) float or None: the columns declared with ``model.features``
     categories : table column -> its category labels, in the order of the integers they
         were mapped to (only for a table with strings in a discrete column)
+    streams : name -> (n, T, width) float, NaN where missing: the observation streams
+        after the first (`model.observation` called again), by their data keys
     """
 
     observations: np.ndarray
@@ -51,6 +53,7 @@ class Dataset:
     source: str = "<arrays>"
     features: np.ndarray | None = None
     categories: dict = dataclasses.field(default_factory=dict)
+    streams: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_sequences(self) -> int:
@@ -81,7 +84,8 @@ class Dataset:
         return dataclasses.replace(
             self, observations=rows(self.observations), actions=rows(self.actions),
             lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
-            features=rows(self.features), source=f"{self.source} ({label})")
+            features=rows(self.features), source=f"{self.source} ({label})",
+            streams={k: rows(v) for k, v in self.streams.items()})
 
 
 def concatenate(parts: list[Dataset], source: str) -> Dataset:
@@ -103,9 +107,12 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
                                 f"in {p.source} ({labels}) than in an earlier shard "
                                 f"({categories[column]}); declare the labels in the "
                                 f"space, fd.Discrete(n, labels=...)")
+    streams = {k: np.concatenate([np.pad(p.streams[k], [(0, 0), (0, T - p.max_length), (0, 0)],
+                                         constant_values=np.nan) for p in parts])
+               for k in parts[0].streams}
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
-                   stack("states", 0), source, stack("features", 0.0), categories)
+                   stack("states", 0), source, stack("features", 0.0), categories, streams)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -233,7 +240,7 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     act_var = decl.variables.get("action")
     if "observations" not in arrays:
         raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
-    unknown = sorted(set(arrays) - set(KNOWN_KEYS))
+    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - {v.key for v in getattr(decl, "streams", [])})
     if unknown:
         warnings.warn(f"{source}: ignoring unknown key(s) {', '.join(map(repr, unknown))}; the "
                       f"data contract reads {', '.join(KNOWN_KEYS)}", FabdslWarning, stacklevel=2)
@@ -279,8 +286,29 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         if states.shape != (n, T):
             raise DataError(f"{source}: 'states' needs shape {(n, T)}, got {states.shape}")
     features = _features(arrays, decl.variables.get("features"), n, T, mask, source)
+    streams = {var.key: _stream(arrays, var, (n, T), mask, source)
+               for var in getattr(decl, "streams", [])}
     obs = np.where(mask[..., None], obs, np.nan)
-    return Dataset(obs, actions, lengths, rewards, states, source, features)
+    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams)
+
+
+def _stream(arrays, var, shape, mask, source) -> np.ndarray:
+    """A further observation stream: the rules of 'observations' (NaN is missing)."""
+    key = var.key
+    if key not in arrays:
+        raise DataError(f"{source}: key '{key}' is missing, but the model declares the "
+                        f"observation stream {key!r} ({var.space.describe()}); found "
+                        f"{sorted(arrays)}")
+    out = _as_steps(arrays[key], var.space, source, key)
+    if out.shape[:2] != shape:
+        raise DataError(f"{source}: '{key}' has shape {np.shape(arrays[key])} but "
+                        f"'observations' has {np.shape(arrays['observations'])}; both need "
+                        f"(n, T, ...) with the same n and T")
+    _check_finite_or_nan(out, mask, source, key)
+    check_scale(out, mask, source, key)
+    if var.space.discrete:
+        _check_categories(out, mask, var.space.n, source, key, allow_nan=True)
+    return np.where(mask[..., None], out, np.nan)
 
 
 def _features(arrays, var, n, T, mask, source):

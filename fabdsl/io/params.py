@@ -11,14 +11,13 @@ from ..errors import FabdslError
 def params_to_json(compiled, states: np.ndarray, params: dict, occupancy=None) -> dict:
     """`states`, `transition` and `initial` of a result file."""
     values = compiled.values[states]
-    fams = [("observation", compiled.observation), ("policy", compiled.policy)]
+    present = [(compiled.family_key(f), f) for f in compiled.families]  # emissions' order
     rows = []
     for k, v in enumerate(values):
         row = {"value": float(v)}
         if occupancy is not None:
             row["occupancy"] = float(occupancy[k])
-        present = [f for f in fams if f[1] is not None]
-        for role, _ in fams:  # every state object has both keys (spec §7)
+        for role in ("observation", "policy"):  # every state object has both keys (spec §7)
             row[role] = {}
         for i, (role, fam) in enumerate(present):
             row[role] = fam.state_to_json(params["emissions"][i], k)
@@ -63,7 +62,7 @@ def _params_from_json(compiled, obj, source):
     K = len(states)
     emissions = []
     for fam in compiled.families:
-        role = fam.role if fam.role == "observation" else "policy"
+        role = compiled.family_key(fam)
         entries = [row.get(role, {}) for row in rows]
         emissions.append(fam.state_from_json(entries, role, values, source))
     trans, init = compiled.transition_piece(), compiled.initial_piece()

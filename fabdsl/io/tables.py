@@ -129,7 +129,7 @@ def column_names(decl) -> dict[str, list[str]]:
     A scalar variable is the column of its declared name (``o``), a vector one the columns
     of its symbols (``o0``, ``o1``, ...)."""
     out = {}
-    for var in decl.variables.values():
+    for var in decl.declared():
         out[var.key] = [str(s) for s in var.symbols]
     return out
 
@@ -177,7 +177,7 @@ def arrays_from_table(df, decl, sequence: str | None, order: str | None,
     label = TableSource(source, layout, dict(wanted))
 
     arrays, categories = {}, {}
-    for var in decl.variables.values():
+    for var in decl.declared():
         block = np.stack([_numeric(df[c], var.space, c, categories, label)
                           for c in wanted[var.key]], axis=-1)
         block = _pad(block, seq_codes, steps, (n, T))
@@ -207,7 +207,7 @@ def _check_columns(df, decl, sequence, order, source) -> list[str]:
     if sequence is not None and sequence == order:
         raise DataError(f"{source}: the sequence and order columns are both {sequence!r}")
     wanted = column_names(decl)
-    for var in decl.variables.values():
+    for var in decl.declared():
         absent = [c for c in wanted[var.key] if c not in columns]
         if absent:
             raise DataError(f"{source}: column(s) {_names(absent)} missing: the model "

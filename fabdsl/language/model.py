@@ -72,7 +72,7 @@ class Weights:
 class Variable:
     """A declared data column: its symbol(s), its space and the data-file key it is read from."""
 
-    role: str  # "action", "observation" or "features"
+    role: str  # "action", "observation" or "features" (a further stream: "observation")
     key: str
     space: Real | Discrete
     symbols: tuple[sp.Symbol, ...]
@@ -114,6 +114,7 @@ class Model:
             raise ModelError(f"Model(discount={self.discount!r}): expected 0 <= discount < 1")
         self.state = sp.Symbol("s", real=True)
         self.variables: dict[str, Variable] = {}
+        self.streams: list[Variable] = []  # observation streams after the first
         self.transition_family = None
         self.initial_distribution = Uniform()
         self.reward_spec = None  # sympy expression, "recorded" or None
@@ -125,8 +126,28 @@ class Model:
         return self._declare("action", "actions", space, name)
 
     def observation(self, space: Real | Discrete, name: str = "o"):
-        """Declare the observation space; returns its sympy symbol (a tuple for a vector)."""
-        return self._declare("observation", "observations", space, name)
+        """Declare an observation stream; returns its sympy symbol (a tuple for a vector).
+
+        The first call declares the observation (data key ``observations``). Each further
+        call, with its own `name`, declares another stream, read from the data key (or
+        table column) `name`; each stream gets its own family, and the streams are
+        independent given the state.
+        """
+        if "observation" not in self.variables:
+            return self._declare("observation", "observations", space, name)
+        taken = [v.key for v in self.declared()] + \
+            [str(sym) for v in self.declared() for sym in v.symbols]
+        reserved = ("observations", "actions", "rewards", "lengths", "states", "features",
+                    "seed", "reward", "state")
+        if name in taken or name in reserved:
+            raise ModelError(
+                f"model {self.name!r}: a second observation stream needs a name of its own "
+                f"(model.observation(space, name='rt')); {name!r} is "
+                f"{'a data-file key' if name in reserved else 'already declared'}"
+            )
+        var = self._variable("observation", name, space, name)
+        self.streams.append(var)
+        return var.symbol
 
     def features(self, space: Real, name: str = "f"):
         """Declare extra per-step feature columns (data key ``features``, shape (n, T, dim)).
@@ -138,9 +159,18 @@ class Model:
             raise ModelError(f"model {self.name!r}: features must be fd.Real(dim), got {space!r}")
         return self._declare("features", "features", space, name)
 
+    def declared(self) -> list[Variable]:
+        """Every declared data column: action, observation, features, further streams."""
+        return list(self.variables.values()) + list(self.streams)
+
     def _declare(self, role, key, space, name):
         if role in self.variables:
             raise ModelError(f"model {self.name!r} declares its {role} space twice")
+        var = self._variable(role, key, space, name)
+        self.variables[role] = var
+        return var.symbol
+
+    def _variable(self, role, key, space, name) -> Variable:
         if not isinstance(space, (Real, Discrete)):
             raise ModelError(
                 f"model {self.name!r}: the {role} space must be fd.Real() or fd.Discrete(n), "
@@ -150,14 +180,21 @@ class Model:
             symbols = (sp.Symbol(name, real=True),)
         else:
             symbols = tuple(sp.Symbol(f"{name}{j}", real=True) for j in range(space.dim))
-        var = Variable(role, key, space, symbols)
-        self.variables[role] = var
-        return var.symbol
+        return Variable(role, key, space, symbols)
 
     # ---- families -----------------------------------------------------------------------
     def observe(self, symbol, family: Family) -> None:
-        """Declare the observation family p_o(o | s)."""
-        self._attach("observation", symbol, family)
+        """Declare the family p_o(o | s) of the observation stream `symbol`."""
+        stream = next((v for v in self.streams if symbol is v.symbol or symbol == v.symbol),
+                      None)
+        if stream is None:
+            self._attach("observation", symbol, family)
+            return
+        self._check_family("observation", family)
+        if stream.family is not None:
+            raise ModelError(f"model {self.name!r} gives the observation stream "
+                             f"{stream.key!r} a family twice")
+        stream.family = family
 
     def act(self, symbol, family: Family) -> None:
         """Declare the policy family pi(a | s)."""
@@ -174,14 +211,17 @@ class Model:
             raise ModelError(
                 f"model {self.name!r}: {symbol!r} is not the declared {role} symbol {var.symbol!r}"
             )
+        self._check_family(role, family)
+        if var.family is not None:
+            raise ModelError(f"model {self.name!r} gives the {role} a family twice")
+        var.family = family
+
+    def _check_family(self, role, family):
         if not isinstance(family, (Family, Structured)):
             raise ModelError(
                 f"model {self.name!r}: the {role} family must be an fd family such as "
                 f"fd.Normal(...), fd.Mixture(...) or fd.LinearGaussian(...), got {family!r}"
             )
-        if var.family is not None:
-            raise ModelError(f"model {self.name!r} gives the {role} a family twice")
-        var.family = family
 
     def transition(self, family: Tabular | NearestRank) -> None:
         """Declare the transition family p(s_t | s_{t-1}, a_{t-1})."""
