@@ -288,6 +288,11 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     features = _features(arrays, decl.variables.get("features"), n, T, mask, source)
     streams = {var.key: _stream(arrays, var, (n, T), mask, source)
                for var in getattr(decl, "streams", [])}
+    _check_domain(obs, mask, obs_var, source, "observations")
+    if actions is not None:
+        _check_domain(actions, mask, act_var, source, "actions")
+    for var in getattr(decl, "streams", []):
+        _check_domain(streams[var.key], mask, var, source, var.key)
     obs = np.where(mask[..., None], obs, np.nan)
     return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams)
 
@@ -398,3 +403,24 @@ def _check_categories(arr, mask, n_categories, source, key, allow_nan):
             f"{vals[i, t]:g}; the declared "
             f"space is discrete with categories 0 to {n_categories - 1}"
         )
+
+
+DOMAINS = {"positive": ("positive", lambda v: v > 0),
+           "counts": ("counts 0, 1, 2, ...", lambda v: (v >= 0) & (v == np.round(v))),
+           "binary": ("0 or 1", lambda v: (v == 0) | (v == 1))}
+
+
+def _check_domain(arr, mask, var, source, key):
+    """Values outside the declared family's domain (a Poisson's counts, say), where the
+    density is zero or undefined: an error naming the step, not a NaN fit."""
+    domain = getattr(getattr(var, "family", None), "domain", None)
+    if domain not in DOMAINS:
+        return
+    what, ok = DOMAINS[domain]
+    with np.errstate(invalid="ignore"):
+        bad = ~ok(arr).all(axis=-1) & ~np.isnan(arr).any(axis=-1) & mask
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise DataError(f"{source}: {key_name(source, key)} at {place(source, i, t)} is "
+                        f"{arr[i, t, 0]:g}; the declared {var.family.name} family needs {what} "
+                        f"({int(bad.sum())} such steps)")

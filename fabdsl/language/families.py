@@ -16,7 +16,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from .constraints import Constraint, positive, real, simplex
+from .constraints import Constraint, positive, real, simplex, unit_interval
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,9 @@ class Family:
     parameters: ClassVar[dict[str, Constraint]] = {}
     elementwise: ClassVar[bool] = True
     support: ClassVar[str | None] = "real"
+    # the data values the density is defined on, checked when data are loaded:
+    # None (any), "positive" (> 0), "counts" (0, 1, 2, ...) or "binary" (0 or 1)
+    domain: ClassVar[str | None] = None
 
     def __init__(self, **bindings):
         if not isinstance(self.parameters, dict):  # a declaration check: the class itself
@@ -132,12 +135,57 @@ class Poisson(Family):
 
     parameters = {"rate": positive}
     support = None
+    domain = "counts"
 
     def log_density(self, x, rate):
         return x * sp.log(rate) - rate - sp.loggamma(x + 1)
 
     def sample(self, rng, rate):
         return rng.poisson(rate).astype(float)
+
+
+class Bernoulli(Family):
+    """A 0/1 flag on `fd.Discrete(2)` (or `fd.Real()` holding 0 and 1):
+    P(x = 1) = p, P(x = 0) = 1 - p."""
+
+    parameters = {"p": unit_interval}
+    support = None
+    domain = "binary"
+
+    def log_density(self, x, p):
+        return x * sp.log(p) + (1 - x) * sp.log(1 - p)
+
+    def sample(self, rng, p):
+        return (rng.random(np.shape(p)) < p).astype(float)
+
+
+class Gamma(Family):
+    """Gamma density with shape a and rate b on positive reals:
+    b^a x^(a-1) exp(-b x) / Gamma(a)."""
+
+    parameters = {"shape": positive, "rate": positive}
+    domain = "positive"
+
+    def log_density(self, x, shape, rate):
+        return (shape * sp.log(rate) + (shape - 1) * sp.log(x) - rate * x
+                - sp.loggamma(shape))
+
+    def sample(self, rng, shape, rate):
+        return rng.gamma(shape, 1.0 / np.asarray(rate))
+
+
+class LogNormal(Family):
+    """Log-normal density on positive reals: log x ~ N(loc, scale^2)."""
+
+    parameters = {"loc": real, "scale": positive}
+    domain = "positive"
+
+    def log_density(self, x, loc, scale):
+        return (-sp.log(x) - sp.log(scale) - sp.log(2 * sp.pi) / 2
+                - (sp.log(x) - loc) ** 2 / (2 * scale**2))
+
+    def sample(self, rng, loc, scale):
+        return rng.lognormal(loc, scale)
 
 
 class Categorical(Family):
