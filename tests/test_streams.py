@@ -128,3 +128,22 @@ def test_a_missing_stream_key_and_a_clashing_name_are_named():
     m.observation(fd.Real(), name="x")
     with pytest.raises(ModelError, match="observation stream 'x' has no family"):
         fd.load_model(m)
+
+
+def test_the_shipped_speed_example_recovers_its_three_states(tmp_path):
+    from pathlib import Path
+
+    from fabdsl.cli import main
+
+    root = Path(__file__).resolve().parents[1]
+    data, out = tmp_path / "speed.npz", tmp_path / "speed.json"
+    assert main(["simulate", str(root / "models" / "speed.py"), "--params",
+                 str(root / "examples" / "speed.truth.json"), "--n", "30", "--T", "60",
+                 "--seed", "3", "-o", str(data)]) == 0
+    assert main(["fit", str(root / "models" / "speed.py"), str(data), "--criterion", "fic",
+                 "--quiet", "-o", str(out)]) == 0
+    import json
+
+    states = json.loads(out.read_text())["states"]
+    got = sorted((round(s["observation"]["loc"]), round(s["correct"]["p"], 1)) for s in states)
+    assert got == [(6, 0.5), (6, 0.9), (7, 0.9)]
