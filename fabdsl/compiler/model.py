@@ -16,11 +16,12 @@ from ..errors import DataError, ModelError
 from ..io.data import Dataset
 from ..language.dynamics import NearestRank, Tabular
 from ..language.model import Model
-from ..language.structured import LinearGaussian, Mixture
+from ..language.structured import LinearGaussian, Mixture, MultivariateNormal
 from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
 from .family import K_SYMBOL, CompiledFamily
 from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
+from .mvn import CompiledMultivariateNormal
 from .symbolic import broadcast, lambdify
 
 
@@ -318,6 +319,8 @@ def compile_piece(family, variable, model: Model, where: str):
         return CompiledMixture(family, variable, model.state, where)
     if isinstance(family, LinearGaussian):
         return CompiledLinearGaussian(family, variable, model, where)
+    if isinstance(family, MultivariateNormal):
+        return CompiledMultivariateNormal(family, variable, where)
     return CompiledFamily(family, variable, model.state, where)
 
 

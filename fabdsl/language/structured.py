@@ -125,3 +125,12 @@ class LinearGaussian(Structured):
     def __repr__(self) -> str:
         feats = ", ".join(map(str, self.features))
         return f"LinearGaussian(features=[{feats}], select={self.select!r})"
+
+
+class MultivariateNormal(Structured):
+    """A Normal with full covariance on `fd.Real(d)`: a mean vector and a d x d covariance
+    per state, D = d + d (d + 1) / 2 free parameters, closed-form M-step (the weighted
+    mean and covariance)."""
+
+    def __repr__(self) -> str:
+        return "MultivariateNormal(loc=free(), cov=free())"
