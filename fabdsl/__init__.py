@@ -58,7 +58,7 @@ _EXPORTS = {
     "Model": ".language.model", "States": ".language.model", "Weights": ".language.model",
     "Discrete": ".language.spaces", "Real": ".language.spaces",
     "LinearGaussian": ".language.structured", "Mixture": ".language.structured",
-    "MultivariateNormal": ".language.structured",
+    "MultivariateNormal": ".language.structured", "Multinomial": ".language.structured",
     "FABPS": ".api", "fit": ".api", "load_data": ".api", "load_model": ".api",
     "simulate": ".api",
     "FitResult": ".result", "read_result": ".result",

@@ -16,11 +16,12 @@ from ..errors import DataError, ModelError
 from ..io.data import Dataset
 from ..language.dynamics import NearestRank, Tabular
 from ..language.model import Model
-from ..language.structured import LinearGaussian, Mixture, MultivariateNormal
+from ..language.structured import LinearGaussian, Mixture, Multinomial, MultivariateNormal
 from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
 from .family import K_SYMBOL, CompiledFamily
 from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
+from .multinomial import CompiledMultinomial
 from .mvn import CompiledMultivariateNormal
 from .symbolic import broadcast, lambdify
 
@@ -321,6 +322,8 @@ def compile_piece(family, variable, model: Model, where: str):
         return CompiledLinearGaussian(family, variable, model, where)
     if isinstance(family, MultivariateNormal):
         return CompiledMultivariateNormal(family, variable, where)
+    if isinstance(family, Multinomial):
+        return CompiledMultinomial(family, variable, where)
     return CompiledFamily(family, variable, model.state, where)
 
 

@@ -421,6 +421,7 @@ def _check_domain(arr, mask, var, source, key):
         bad = ~ok(arr).all(axis=-1) & ~np.isnan(arr).any(axis=-1) & mask
     if bad.any():
         i, t = np.argwhere(bad)[0]
+        value = arr[i, t][~ok(arr[i, t])][0]
         raise DataError(f"{source}: {key_name(source, key)} at {place(source, i, t)} is "
-                        f"{arr[i, t, 0]:g}; the declared {var.family.name} family needs {what} "
+                        f"{value:g}; the declared {var.family.name} family needs {what} "
                         f"({int(bad.sum())} such steps)")

@@ -134,3 +134,28 @@ class MultivariateNormal(Structured):
 
     def __repr__(self) -> str:
         return "MultivariateNormal(loc=free(), cov=free())"
+
+
+class Multinomial(Structured):
+    """Counts of d categories per step on `fd.Real(d)`, the total varying from step to step:
+    P(x) = n! / prod x_j! prod p_j^x_j with n = sum x_j, a simplex p per state (d - 1 free
+    parameters), closed-form M-step (the weighted shares of the counts).
+
+    Parameters
+    ----------
+    trials
+        The total per step that `fabdsl simulate` draws (fitting reads each step's total
+        from the data and needs none).
+    """
+
+    domain = "counts"
+
+    def __init__(self, trials: int | None = None):
+        if trials is not None and not (isinstance(trials, int) and trials >= 1):
+            raise ModelError(f"Multinomial(trials=...) takes an integer of at least 1, "
+                             f"got {trials!r}")
+        self.trials = trials
+
+    def __repr__(self) -> str:
+        extra = "" if self.trials is None else f", trials={self.trials}"
+        return f"Multinomial(probs=free(){extra})"
