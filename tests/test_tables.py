@@ -251,3 +251,12 @@ def test_the_cli_reports_a_bad_table_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("fabdsl: error:") and "Traceback" not in err
     assert "column 'a' has NaN or infinity at sequence 1, step 1 (table row 1, line 3)" in err
+
+
+def test_sequence_ids_of_mixed_types_are_grouped():
+    model = fd.load_model(SYNTHETIC)
+    df = pd.DataFrame({"id": ["x", 3, "x", 3], "o": [1.0, 2.0, 3.0, 4.0], "a": [0.0] * 4},
+                      dtype=object).astype({"o": float, "a": float})
+    data = fd.load_data(df, model, sequence="id")
+    rows = sorted(data.observations[..., 0].tolist())
+    assert rows == [[1.0, 3.0], [2.0, 4.0]]

@@ -234,7 +234,10 @@ def _sequence_codes(df, sequence, source, layout) -> tuple[np.ndarray, list]:
     if col.isna().any():
         raise DataError(f"{source}: the sequence column {sequence!r} is empty at "
                         f"{layout.row(_first(col.isna()))}; every row needs a sequence id")
-    codes, uniques = pd.factorize(col, sort=True)  # a shuffled table: the same data set
+    try:
+        codes, uniques = pd.factorize(col, sort=True)  # a shuffled table: the same data set
+    except TypeError:  # ids of mixed types (numbers and strings): first appearance
+        codes, uniques = pd.factorize(col, sort=False)
     return codes.astype(np.int64), [_plain(u) for u in uniques]
 
 
