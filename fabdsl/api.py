@@ -25,6 +25,7 @@ from .io.data import Dataset, concatenate, dataset_from_arrays
 from .io.data import load_data as _load_data
 from .io.modelfile import load_model_file
 from .io.params import params_from_json
+from .io.tables import is_dataframe
 from .language.model import Model
 from .result import FitResult, read_result
 from .simulate import simulate as _simulate
@@ -52,17 +53,25 @@ def load_model(path_or_model: str | Path | Model) -> CompiledModel:
     return load_model_file(path_or_model)
 
 
-def load_data(path_or_arrays, model) -> Dataset:
-    """Read a data file (or a dict of arrays) and validate it against the model.
+def load_data(path_or_arrays, model, *, sequence: str | None = None,
+              order: str | None = None) -> Dataset:
+    """Read a data file (or a dict of arrays, or a pandas DataFrame) and validate it
+    against the model.
 
     Parameters
     ----------
     path_or_arrays
-        A data file path (.npz); a list of paths, a data set in shards (each is validated,
-        errors name the file, and their sequences are taken in order); a dict of arrays
-        with the data file's keys; a `Dataset` (returned as it is); or `fd.Sequences`.
+        A data file path (.npz, or a table: .csv, .tsv, .parquet); a list of paths, a data
+        set in shards (each is validated, errors name the file, and their sequences are
+        taken in order); a dict of arrays with the data file's keys; a pandas DataFrame; a
+        `Dataset` (returned as it is); or `fd.Sequences`. A table (the ``tables`` extra) is
+        in long format, one row per step; see docs/file-formats.md.
     model
         A model file path, an `fd.Model` or a compiled model.
+    sequence
+        A table's column of sequence ids (None: one sequence).
+    order
+        A table's column that orders the steps within a sequence (None: the rows' order).
 
     Returns
     -------
@@ -84,13 +93,13 @@ def load_data(path_or_arrays, model) -> Dataset:
     if isinstance(path_or_arrays, (list, tuple)):
         paths = _shard_paths(path_or_arrays)
         if len(paths) == 1:
-            return _load_data(paths[0], model)
-        parts = [_load_data(p, model) for p in paths]
+            return _load_data(paths[0], model, sequence, order)
+        parts = [_load_data(p, model, sequence, order) for p in paths]
         return concatenate(parts, f"data files {', '.join(map(str, paths))}")
-    if not isinstance(path_or_arrays, (str, Path)):
-        raise FabdslError(f"data must be a data file path, a list of them, a dict of arrays "
-                          f"or a Dataset, got {type(path_or_arrays).__name__}")
-    return _load_data(path_or_arrays, model)
+    if not isinstance(path_or_arrays, (str, Path)) and not is_dataframe(path_or_arrays):
+        raise FabdslError(f"data must be a data file path, a list of them, a dict of arrays, "
+                          f"a DataFrame or a Dataset, got {type(path_or_arrays).__name__}")
+    return _load_data(path_or_arrays, model, sequence, order)
 
 
 def _shard_paths(paths) -> list:
@@ -99,7 +108,7 @@ def _shard_paths(paths) -> list:
         raise FabdslError("no data files given")
     bad = [p for p in paths if not isinstance(p, (str, Path))]
     if bad:
-        raise FabdslError(f"data shards must be .npz file paths, got {type(bad[0]).__name__}")
+        raise FabdslError(f"data shards must be file paths, got {type(bad[0]).__name__}")
     return paths
 
 
@@ -196,8 +205,9 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
     outcome = run_search(engine)
     log_lik = engine.log_likelihood(outcome.best)
     return _result(model, opts, outcome, log_lik, time.perf_counter() - started, engine,
-                   {"source": data.source, "n_sequences": data.n_sequences,
-                    "n_steps": data.n_steps, "max_length": data.max_length},
+                   {"source": str(data.source), "n_sequences": data.n_sequences,
+                    "n_steps": data.n_steps, "max_length": data.max_length,
+                    **({"categories": data.categories} if data.categories else {})},
                    q=engine.posterior_array(outcome.best.q))
 
 

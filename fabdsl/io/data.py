@@ -13,6 +13,15 @@ import numpy as np
 
 from ..errors import DataError, FabdslWarning
 from ..guards import check_scale
+from .tables import (
+    CSV_SUFFIXES,
+    arrays_from_table,
+    is_dataframe,
+    is_table_path,
+    key_name,
+    place,
+    read_table,
+)
 
 KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed")
 
@@ -30,6 +39,10 @@ class Dataset:
     states : (n, T) int or None (true states of simulated data; never read by fit)
     source : where the data came from, for messages
     features : (n, T, F) float or None: the columns declared with ``model.features``
+    categories : table column -> its category labels, in the order of the integers they
+        were mapped to (only for a table with strings in a discrete column)
+    streams : name -> (n, T, width) float, NaN where missing: the observation streams
+        after the first (`model.observation` called again), by their data keys
     """
 
     observations: np.ndarray
@@ -39,6 +52,8 @@ class Dataset:
     states: np.ndarray | None = None
     source: str = "<arrays>"
     features: np.ndarray | None = None
+    categories: dict = dataclasses.field(default_factory=dict)
+    streams: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_sequences(self) -> int:
@@ -69,7 +84,8 @@ class Dataset:
         return dataclasses.replace(
             self, observations=rows(self.observations), actions=rows(self.actions),
             lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
-            features=rows(self.features), source=f"{self.source} ({label})")
+            features=rows(self.features), source=f"{self.source} ({label})",
+            streams={k: rows(v) for k, v in self.streams.items()})
 
 
 def concatenate(parts: list[Dataset], source: str) -> Dataset:
@@ -83,9 +99,20 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
         return np.concatenate([np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2),
                                       constant_values=fill) for a in arrays])
 
+    categories = {}
+    for p in parts:
+        for column, labels in p.categories.items():
+            if categories.setdefault(column, labels) != labels:
+                raise DataError(f"{source}: column {column!r} maps its labels differently "
+                                f"in {p.source} ({labels}) than in an earlier shard "
+                                f"({categories[column]}); declare the labels in the "
+                                f"space, fd.Discrete(n, labels=...)")
+    streams = {k: np.concatenate([np.pad(p.streams[k], [(0, 0), (0, T - p.max_length), (0, 0)],
+                                         constant_values=np.nan) for p in parts])
+               for k in parts[0].streams}
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
-                   stack("states", 0), source, stack("features", 0.0))
+                   stack("states", 0), source, stack("features", 0.0), categories, streams)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -158,9 +185,52 @@ def _sniff(path: Path) -> str:
     return f"not an .npz archive (it starts with bytes {head[:4]!r})"
 
 
-def load_data(path: str | Path, model) -> Dataset:
-    """Read and validate a data file against a declared (or compiled) model."""
+def load_data(path, model, sequence: str | None = None, order: str | None = None) -> Dataset:
+    """Read and validate a data file (or a pandas DataFrame) against a declared (or
+    compiled) model.
+
+    Parameters
+    ----------
+    path
+        An ``.npz`` file, a table file (``.csv``, ``.tsv``, ``.parquet``) or a DataFrame.
+    model
+        The declaration or compiled model the data must fit.
+    sequence, order
+        For a table: the column of sequence ids (None: one sequence) and the column that
+        orders the steps within a sequence (None: the rows' order). Long format: one row
+        per step (`fabdsl.io.tables`).
+    """
+    if is_dataframe(path):
+        return dataset_from_table(model, path, sequence, order, "data frame")
+    if is_table_path(path):
+        first_line = 2 if Path(path).suffix.lower() in CSV_SUFFIXES else None  # the header
+        return dataset_from_table(model, read_table(path), sequence, order,
+                                  f"data file {path}", first_line)
+    for flag, value in (("sequence", sequence), ("order", order)):
+        if value is not None:
+            raise DataError(f"data file {path}: the {flag} column {value!r} applies to a "
+                            f"table (.csv, .tsv, .parquet or a DataFrame); an .npz file holds "
+                            f"padded (n, T) arrays")
     return dataset_from_arrays(model, read_npz(path), source=f"data file {path}")
+
+
+def dataset_from_table(model, df, sequence: str | None, order: str | None,
+                       source: str, first_line: int | None = None) -> Dataset:
+    """Validate a long table (one row per step) against `model`: its columns are matched
+    to the declared names, and the result obeys every rule of the .npz contract."""
+    decl = getattr(model, "declaration", model)
+    table = arrays_from_table(df, decl, sequence, order, source, first_line)
+    if table.ignored:
+        warnings.warn(f"{source}: ignoring column(s) {', '.join(map(repr, table.ignored))}; "
+                      f"the model reads {_read_columns(table)}", FabdslWarning, stacklevel=3)
+    data = dataset_from_arrays(model, table.arrays, source=table.source)
+    data.categories = table.categories
+    return data
+
+
+def _read_columns(table) -> str:
+    cols = [c for cols in table.source.columns.values() for c in cols]
+    return ", ".join(map(repr, cols)) or "no column"
 
 
 def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
@@ -170,7 +240,7 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     act_var = decl.variables.get("action")
     if "observations" not in arrays:
         raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
-    unknown = sorted(set(arrays) - set(KNOWN_KEYS))
+    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - {v.key for v in getattr(decl, "streams", [])})
     if unknown:
         warnings.warn(f"{source}: ignoring unknown key(s) {', '.join(map(repr, unknown))}; the "
                       f"data contract reads {', '.join(KNOWN_KEYS)}", FabdslWarning, stacklevel=2)
@@ -201,7 +271,8 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         bad = ~np.isfinite(rewards) & mask
         if bad.any():
             i, t = np.argwhere(bad)[0]
-            raise DataError(f"{source}: 'rewards' is not finite at sequence {i}, step {t}")
+            raise DataError(f"{source}: {key_name(source, 'rewards')} is not finite at "
+                            f"{place(source, i, t)}")
         check_scale(rewards[..., None], mask, source, "rewards")
         rewards = np.where(mask, rewards, 0.0)
     elif decl.reward_spec == "recorded":
@@ -215,8 +286,34 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         if states.shape != (n, T):
             raise DataError(f"{source}: 'states' needs shape {(n, T)}, got {states.shape}")
     features = _features(arrays, decl.variables.get("features"), n, T, mask, source)
+    streams = {var.key: _stream(arrays, var, (n, T), mask, source)
+               for var in getattr(decl, "streams", [])}
+    _check_domain(obs, mask, obs_var, source, "observations")
+    if actions is not None:
+        _check_domain(actions, mask, act_var, source, "actions")
+    for var in getattr(decl, "streams", []):
+        _check_domain(streams[var.key], mask, var, source, var.key)
     obs = np.where(mask[..., None], obs, np.nan)
-    return Dataset(obs, actions, lengths, rewards, states, source, features)
+    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams)
+
+
+def _stream(arrays, var, shape, mask, source) -> np.ndarray:
+    """A further observation stream: the rules of 'observations' (NaN is missing)."""
+    key = var.key
+    if key not in arrays:
+        raise DataError(f"{source}: key '{key}' is missing, but the model declares the "
+                        f"observation stream {key!r} ({var.space.describe()}); found "
+                        f"{sorted(arrays)}")
+    out = _as_steps(arrays[key], var.space, source, key)
+    if out.shape[:2] != shape:
+        raise DataError(f"{source}: '{key}' has shape {np.shape(arrays[key])} but "
+                        f"'observations' has {np.shape(arrays['observations'])}; both need "
+                        f"(n, T, ...) with the same n and T")
+    _check_finite_or_nan(out, mask, source, key)
+    check_scale(out, mask, source, key)
+    if var.space.discrete:
+        _check_categories(out, mask, var.space.n, source, key, allow_nan=True)
+    return np.where(mask[..., None], out, np.nan)
 
 
 def _features(arrays, var, n, T, mask, source):
@@ -243,8 +340,9 @@ def _finite_steps(arrays, key, space, shape, mask, source, declared: str) -> np.
     bad = ~np.isfinite(out).all(axis=-1) & mask
     if bad.any():
         i, t = np.argwhere(bad)[0]
-        raise DataError(f"{source}: '{key}' has NaN or infinity at sequence {i}, step {t} "
-                        f"({int(bad.sum())} such steps); {key} must be finite")
+        raise DataError(f"{source}: {key_name(source, key)} has NaN or infinity at "
+                        f"{place(source, i, t)} ({int(bad.sum())} such steps); {key} must "
+                        f"be finite")
     check_scale(out, mask, source, key)
     return out
 
@@ -289,7 +387,8 @@ def _check_finite_or_nan(arr, mask, source, key):
     if bad.any():
         i, t = np.argwhere(bad)[0]
         raise DataError(
-            f"{source}: '{key}' is infinite at sequence {i}, step {t}; use NaN for a missing value"
+            f"{source}: {key_name(source, key)} is infinite at {place(source, i, t)}; use "
+            f"NaN for a missing value"
         )
 
 
@@ -300,6 +399,29 @@ def _check_categories(arr, mask, n_categories, source, key, allow_nan):
     if bad.any():
         i, t = np.argwhere(bad)[0]
         raise DataError(
-            f"{source}: '{key}' at sequence {i}, step {t} is {vals[i, t]:g}; the declared "
+            f"{source}: {key_name(source, key)} at {place(source, i, t)} is "
+            f"{vals[i, t]:g}; the declared "
             f"space is discrete with categories 0 to {n_categories - 1}"
         )
+
+
+DOMAINS = {"positive": ("positive", lambda v: v > 0),
+           "counts": ("counts 0, 1, 2, ...", lambda v: (v >= 0) & (v == np.round(v))),
+           "binary": ("0 or 1", lambda v: (v == 0) | (v == 1))}
+
+
+def _check_domain(arr, mask, var, source, key):
+    """Values outside the declared family's domain (a Poisson's counts, say), where the
+    density is zero or undefined: an error naming the step, not a NaN fit."""
+    domain = getattr(getattr(var, "family", None), "domain", None)
+    if domain not in DOMAINS:
+        return
+    what, ok = DOMAINS[domain]
+    with np.errstate(invalid="ignore"):
+        bad = ~ok(arr).all(axis=-1) & ~np.isnan(arr).any(axis=-1) & mask
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        value = arr[i, t][~ok(arr[i, t])][0]
+        raise DataError(f"{source}: {key_name(source, key)} at {place(source, i, t)} is "
+                        f"{value:g}; the declared {var.family.name} family needs {what} "
+                        f"({int(bad.sum())} such steps)")
