@@ -10,14 +10,25 @@ and the sequences' ``lengths``. The filter is scaled (each step's posterior norm
 the log normalisers summed), Viterbi runs in log space: neither underflows, whatever the
 length. Smoothing is the engine's forward-backward kernel and has no recursion here.
 
+The compiled Viterbi's recursions are written once, in `fabdsl.engine.viterbi_passes`,
+with the emission reader as their parameter: `viterbi_entries` generates them with a
+reader into a module numba caches on disk, and `run_viterbi` runs such a module (the
+two-thread split of a long sequence included). This module's reader (`source`, `emit`)
+reads the (n, T, K) array; `fabdsl.inference_fused` builds one that evaluates a
+family's log-density inside the recursions.
+
 numba is imported, and the kernels compiled (cached on disk as numba caches), on the
 first call, never at import.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import sys
 import threading
+from functools import cache
+from pathlib import Path
 
 import numpy as np
 
@@ -136,107 +147,98 @@ def _filter_py(log_e, p0, AT, index, lengths, alpha, log_z):
         log_z[i] = total
 
 
-def _viterbi_py(log_e, log_p0, log_A, log_AT, index, lengths, path, log_prob):
-    # log_A[m, h, j] = log p(s_t = j | s_{t-1} = h) and log_AT[m, j, h] the same: each
-    # loop reads along a row
-    n, T, K = log_e.shape
-    delta = np.empty((T, K))
-    for i in range(n):
-        L = lengths[i]
-        if L == 0:  # a sequence the caller splits over two threads
-            continue
-        _forward_py(log_e[i], log_p0, log_A, index[i], L - 1, delta)
-        s = 0
-        for k in range(1, K):
-            if delta[L - 1, k] > delta[L - 1, s]:
-                s = k
-        log_prob[i] = delta[L - 1, s]
-        _trace_back_py(delta, log_AT, index[i], L - 1, s, path[i])
+# ---- the compiled Viterbi: one recursion source (viterbi_passes), a reader per route -------
+
+# numba options of the array reader's functions (see viterbi_passes): "always" inlines
+# the copy into the recursions, as the fused reader's evaluation is
+_ARRAY_JIT = """{
+    "source": {},
+    "emit": {"inline": "always"},
+}"""
+
+# The lines after the recursions and the reader in a generated module: every function
+# named in the recursions' and the reader's _JIT jitted, to be cached with it
+_WRAP = """
+import numba as _numba
+
+for _name, _options in {**_JIT, **READER_JIT}.items():
+    globals()[_name] = _numba.njit(nogil=True, cache=_CACHE, **_options)(globals()[_name])
+"""
 
 
-def _forward_py(le, log_p0, log_A, idx, m, delta):
-    """delta[t, j] = max over paths into (t, j) of log p(path, data up to t), t <= m."""
-    K = le.shape[1]
-    for k in range(K):
-        delta[0, k] = log_p0[k] + le[0, k]
-    for t in range(1, m + 1):
-        a = log_A[idx[t]]
-        for j in range(K):
-            delta[t, j] = -np.inf
-        # the loop over the to-state j innermost, along a row of a, and max() rather
-        # than a branch: the compiler vectorises it (3 times faster at K = 8)
-        for h in range(K):
-            d = delta[t - 1, h]
-            for j in range(K):
-                delta[t, j] = max(delta[t, j], d + a[h, j])
-        for j in range(K):
-            delta[t, j] += le[t, j]
+def source(data, i):
+    """The array reader: sequence i's rows of the log-emission array data[0]."""
+    return (data[0][i],)
 
 
-def _backward_py(le, log_AT, idx, m, L, beta):
-    """beta[t - m, h] = max over paths from (t, h) of log p(data after t | s_t = h),
-    m <= t < L."""
-    K = le.shape[1]
-    for k in range(K):
-        beta[L - 1 - m, k] = 0.0
-    for t in range(L - 2, m - 1, -1):
-        a = log_AT[idx[t + 1]]  # a[j, h] = log p(j | h): the from-state innermost
-        for h in range(K):
-            beta[t - m, h] = -np.inf
-        for j in range(K):
-            g = le[t + 1, j] + beta[t + 1 - m, j]
-            for h in range(K):
-                beta[t - m, h] = max(beta[t - m, h], g + a[j, h])
+def emit(src, t, le):
+    """The array reader: step t's row of the sequence's log emissions."""
+    log_e = src[0]
+    for k in range(le.shape[0]):
+        le[k] = log_e[t, k]
 
 
-def _trace_back_py(delta, log_AT, idx, m, s, path):
-    """The path from its state s at m back to step 0 through the stored deltas: one
-    argmax per step, not K."""
-    K = delta.shape[1]
-    path[m] = s
-    for t in range(m, 0, -1):
-        a = log_AT[idx[t]]
-        best = -np.inf
-        arg = 0
-        for h in range(K):
-            v = delta[t - 1, h] + a[s, h]
-            if v > best:
-                best = v
-                arg = h
-        s = arg
-        path[t - 1] = s
+def viterbi_entries(reader: str, directory: Path | None, namespace: dict | None = None):
+    """The Viterbi recursions (`fabdsl.engine.viterbi_passes`) instantiated for a reader.
+
+    Parameters
+    ----------
+    reader : str
+        Python source defining ``source`` and ``emit`` as plain Python functions, with any
+        names they use, and ``READER_JIT`` (name -> numba options of each function to
+        jit, those two included); see `fabdsl.engine.fb_driver.reader_text`. The text is
+        the key of the module.
+    directory : path or None
+        Where the generated module is kept, so that numba caches its compilation (once
+        per machine); None: in memory, compiled again in each process.
+    namespace : dict, optional
+        Objects the reader uses without importing them (forces an in-memory module).
+
+    Returns
+    -------
+    types.ModuleType
+        The generated module; `run_viterbi` runs it.
+    """
+    from . import fb_modules
+
+    text = (f"# generated by fabdsl.engine.decoding from viterbi_passes.py and a reader; "
+            f"{_stamp()}\n{_passes_text()}\n\n# --- the reader\n{reader}\n{_WRAP}")
+    return fb_modules.load(text, directory, namespace)
 
 
-def _trace_forward_py(le, beta, log_A, idx, m, L, s, path):
-    """The path from its state s at m on to step L - 1 through the stored betas."""
-    K = le.shape[1]
-    path[m] = s
-    for t in range(m, L - 1):
-        a = log_A[idx[t + 1]]
-        best = -np.inf
-        arg = 0
-        for j in range(K):
-            v = a[s, j] + le[t + 1, j] + beta[t + 1 - m, j]
-            if v > best:
-                best = v
-                arg = j
-        s = arg
-        path[t + 1] = s
+@cache
+def _stamp() -> str:
+    """What the generated code depends on besides its text: numba and Python."""
+    import numba
+
+    return hashlib.sha256(f"{numba.__version__} {sys.version}".encode()).hexdigest()[:16]
+
+
+@cache
+def _passes_text() -> str:
+    return (Path(__file__).parent / "viterbi_passes.py").read_text(encoding="utf-8")
+
+
+def _array_module():
+    """The recursions with the array reader (cached where the compiled E-step is)."""
+    if "viterbi" not in _compiled:
+        from . import fb_compiled, fb_driver
+
+        with _lock:
+            if "viterbi" not in _compiled:
+                reader = fb_driver.reader_text(source, emit, jit=_ARRAY_JIT)
+                _compiled["viterbi"] = viterbi_entries(reader, fb_compiled._kernel_dir())
+    return _compiled["viterbi"]
 
 
 def _kernel(name: str):
+    """The compiled filter (numba caches it beside this file)."""
     if name not in _compiled:
         with _lock:
             if name not in _compiled:
                 import numba
 
-                jit = numba.njit(cache=True, nogil=True)
-                for part in (_forward_py, _backward_py, _trace_back_py, _trace_forward_py):
-                    globals()[part.__name__] = jit(part)  # what the kernels below call
-                kernels = {"filter": jit(_filter_py), "viterbi": jit(_viterbi_py)}
-                for part in (_forward_py, _backward_py, _trace_back_py, _trace_forward_py):
-                    kernels[part.__name__] = globals()[part.__name__]
-                _compiled.update(kernels)
+                _compiled[name] = numba.njit(cache=True, nogil=True)(_filter_py)
     return _compiled[name]
 
 
@@ -263,14 +265,47 @@ def viterbi_compiled(log_e, log_p0, A, index, lengths,
                      split_min: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`viterbi_numpy` compiled: the same path (ties to the lowest state) and log_prob.
 
+    A sequence of at least `split_min` steps (default `SPLIT_MIN`) runs on two threads:
+    see `run_viterbi`."""
+    log_e = np.ascontiguousarray(log_e, dtype=np.float64)
+    return run_viterbi(_array_module(), (log_e,), log_e.shape[:2], log_p0, A, index,
+                       lengths, split_min)
+
+
+def run_viterbi(module, data: tuple, shape: tuple[int, int], log_p0, A, index, lengths,
+                split_min: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The MAP path and its log-probability, by the recursions of `module` (one of
+    `viterbi_entries`) on the reader's arrays `data`.
+
     A sequence of at least `split_min` steps (default `SPLIT_MIN`; on a machine with two
     cores or more) runs on two threads: one runs the max-product forward over its first
     half while the other runs it backward (the best continuation of each state) over the
     second, the path's state at the middle is the best of their sums, and each thread
     then traces its half from there. The same path up to ties between equally probable
-    paths, in about half the time."""
-    log_e = np.ascontiguousarray(log_e, dtype=np.float64)
-    n, T, K = log_e.shape
+    paths, in about half the time.
+
+    Parameters
+    ----------
+    module
+        The generated recursions with a reader.
+    data : tuple
+        The reader's arrays, handed to its ``source``.
+    shape : (n, T)
+        Sequences and steps.
+    log_p0, A, index, lengths
+        As for `viterbi_numpy`.
+    split_min : int, optional
+        Steps from which a sequence runs on two threads.
+
+    Returns
+    -------
+    path : (n, T) int
+        -1 past each length.
+    log_prob : (n,) float
+    """
+    from . import fb_modules
+
+    n, T = shape
     with np.errstate(divide="ignore"):
         log_A = np.ascontiguousarray(np.log(A), dtype=np.float64)
     log_AT = np.ascontiguousarray(log_A.transpose(0, 2, 1))
@@ -280,11 +315,12 @@ def viterbi_compiled(log_e, log_p0, A, index, lengths,
     path = np.full((n, T), -1, dtype=np.int64)
     log_prob = np.zeros(n)
     split = split_rows(lengths, split_min)
-    _kernel("viterbi")(log_e, log_p0, log_A, log_AT, index, np.where(split, 0, lengths),
-                       path, log_prob)
+    fb_modules.call(module, module._viterbi, data, log_p0, log_A, log_AT, index,
+                    np.where(split, 0, lengths), path, log_prob)
     for i in np.flatnonzero(split):
-        log_prob[i] = _viterbi_split(log_e[i], log_p0, log_A, log_AT, index[i],
-                                     int(lengths[i]), path[i])
+        # a corrupt cache file of a split entry is retried without the cache, as above
+        log_prob[i] = fb_modules.call(module, _viterbi_split, module, data, int(i), log_p0,
+                                      log_A, log_AT, index[i], int(lengths[i]), path[i])
     return path, log_prob
 
 
@@ -297,26 +333,39 @@ def split_rows(lengths: np.ndarray, split_min: int | None = None) -> np.ndarray:
     return np.asarray(lengths) >= max(split_min, 2)
 
 
-def _viterbi_split(le, log_p0, log_A, log_AT, idx, L, path) -> float:
-    """One long sequence's Viterbi on two threads (see `viterbi_compiled`)."""
+def _viterbi_split(module, data, i, log_p0, log_A, log_AT, idx, L, path) -> float:
+    """Sequence i's Viterbi on two threads (see `run_viterbi`)."""
     m = L // 2
-    K = le.shape[1]
+    K = len(log_p0)
     delta, beta = np.empty((m + 1, K)), np.empty((L - m, K))
-    _in_threads((_kernel("_forward_py"), (le, log_p0, log_A, idx, m, delta)),
-                (_kernel("_backward_py"), (le, log_AT, idx, m, L, beta)))
+    _in_threads((module._split_forward, (data, i, log_p0, log_A, idx, m, delta)),
+                (module._split_backward, (data, i, log_AT, idx, m, L, beta)))
     total = delta[m] + beta[0]
     s = int(np.argmax(total))
-    _in_threads((_kernel("_trace_back_py"), (delta, log_AT, idx, m, s, path)),
-                (_kernel("_trace_forward_py"), (le, beta, log_A, idx, m, L, s, path)))
+    _in_threads((module._trace_back, (delta, log_AT, idx, m, s, path)),
+                (module._split_trace_forward, (data, i, beta, log_A, idx, m, L, s, path)))
     return float(total[s])
 
 
 def _in_threads(*calls) -> None:
-    """Run compiled (GIL-free) calls at once, one thread each; the first on this one."""
-    threads = [threading.Thread(target=fn, args=args) for fn, args in calls[1:]]
+    """Run compiled (GIL-free) calls at once, one thread each; the first on this one. An
+    exception in another thread is raised here (after all have finished), not lost."""
+    errors: list[BaseException] = []
+
+    def guarded(fn, args):
+        try:
+            fn(*args)
+        except BaseException as exc:  # handed to the calling thread below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=guarded, args=call) for call in calls[1:]]
     for th in threads:
         th.start()
     fn, args = calls[0]
-    fn(*args)
-    for th in threads:
-        th.join()
+    try:
+        fn(*args)
+    finally:
+        for th in threads:
+            th.join()
+    if errors:
+        raise errors[0]
