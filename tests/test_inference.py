@@ -5,6 +5,7 @@ numpy against the compiled kernels."""
 from __future__ import annotations
 
 import itertools
+import os
 
 import numpy as np
 import pytest
@@ -478,3 +479,67 @@ def test_without_numba_the_numpy_path_gives_the_same_decoding(monkeypatch):
     plain = decoder.decode(sim)
     for key, value in compiled.arrays().items():
         np.testing.assert_allclose(plain.arrays()[key], value, rtol=1e-12, atol=1e-12)
+
+
+# Both compiled Viterbi routes in a fresh process, a long sequence split over two threads
+# among them; prints the results and numba's cache hits and misses of every entry called
+VITERBI_CHILD = r"""
+import json, sys
+import numpy as np
+import fabdsl as fd
+from fabdsl import inference_fused
+from fabdsl.engine import decoding
+
+rng = np.random.default_rng(0)
+K, T = 3, 3000
+log_e = rng.normal(size=(2, T, K))
+A = (np.full((K, K), 0.1) + 0.7 * np.eye(K))[None]
+log_p0 = np.log(np.full(K, 1 / K))
+array = decoding.viterbi_compiled(log_e, log_p0, A, None, np.array([T, 40]), split_min=1000)
+decoder = fd.Decoder(fd.load_model(sys.argv[1]), sys.argv[2])
+data = decoder.data({"observations": rng.normal(0, 2, size=(2, T)),
+                     "lengths": np.array([T, 40])})
+fused = inference_fused.fused_viterbi(decoder, data, split_min=1000)
+entries = ("_viterbi", "_split_forward", "_split_backward", "_trace_back",
+           "_split_trace_forward")
+modules = [decoding._array_module(), *inference_fused._modules.values()]
+stats = [{"hits": sum(getattr(m, e).stats.cache_hits.values()),
+          "misses": sum(getattr(m, e).stats.cache_misses.values())}
+         for m in modules for e in entries]
+print(json.dumps({"results": [[r[0].tolist(), r[1].tolist()] for r in (array, fused)],
+                  "entries": stats, "modules": [m.__file__ for m in modules]}))
+"""
+
+
+def run_viterbi_child(tmp) -> dict:
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "FABDSL_CACHE_DIR": str(tmp / "fabdsl"),
+           "NUMBA_CACHE_DIR": str(tmp / "numba"), "PYTHONPATH": str(root)}
+    out = subprocess.run([sys.executable, "-c", VITERBI_CHILD, "models/gaussian_hmm.py",
+                          "examples/gaussian_hmm.truth.json"],
+                         capture_output=True, text=True, env=env, cwd=root)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow  # two fresh processes compile the recursions
+def test_a_second_process_loads_both_viterbi_routes_from_the_cache(tmp_path):
+    """The recursions generated with each reader are compiled once per machine: a second
+    process on the same cache loads every entry it calls (numba's cache stats) and gives
+    the same bits."""
+    if not kern.numba_available():
+        pytest.skip("numba is not installed")
+    first, second = run_viterbi_child(tmp_path), run_viterbi_child(tmp_path)
+    assert len(first["entries"]) == 10  # two modules, five entries each
+    # (an entry also called from another, _trace_back, compiles once per caller's types)
+    assert all(e["hits"] == 0 and e["misses"] >= 1 for e in first["entries"])
+    assert all(e["hits"] >= 1 and e["misses"] == 0 for e in second["entries"])
+    assert second["results"] == first["results"]
+    assert {str(tmp_path / "numba" / "fabdsl"), str(tmp_path / "fabdsl" / "kernels")} == {
+        str(os.path.dirname(f)) for f in first["modules"]}
