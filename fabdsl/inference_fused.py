@@ -71,12 +71,15 @@ def _module(fused):
     from .compiler.fused import kernel_dir
     from .engine import fb_driver
 
-    reader = fb_driver.reader_text(source, emit, jit=_JIT,
-                                   extra=f"import math\n\n{fused.source}")
+    found = _modules.get(fused.source)  # (reading the reader's source takes a millisecond)
+    if found is not None:
+        return found
     with _lock:
-        if reader not in _modules:
-            _modules[reader] = kern.viterbi_entries(reader, kernel_dir())
-        return _modules[reader]
+        if fused.source not in _modules:
+            reader = fb_driver.reader_text(source, emit, jit=_JIT,
+                                           extra=f"import math\n\n{fused.source}")
+            _modules[fused.source] = kern.viterbi_entries(reader, kernel_dir())
+        return _modules[fused.source]
 
 
 def fused_viterbi(decoder, dataset, split_min: int | None = None):
