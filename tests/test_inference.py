@@ -428,6 +428,19 @@ def test_split_viterbi_of_a_long_sequence_is_the_serial_one():
         np.testing.assert_allclose(split[1], other[1], rtol=1e-12)
 
 
+def test_an_error_in_a_split_thread_is_raised_not_lost():
+    """The two-thread split runs one call on another thread: what fails there reaches the
+    caller (a lost exception would leave the half path unwritten)."""
+    done = []
+
+    def fails():
+        raise ValueError("in the other thread")
+
+    with pytest.raises(ValueError, match="in the other thread"):
+        kern._in_threads((lambda: done.append(1), ()), (fails, ()))
+    assert done == [1]  # the calling thread's call ran to the end
+
+
 def test_log_likelihood_and_score_refuse_a_numpy_array():
     model = fd.load_model("models/gaussian_hmm.py")
     sim = fd.simulate(model, "examples/gaussian_hmm.truth.json", n=4, T=10, seed=0)
