@@ -27,6 +27,7 @@ import hashlib
 import os
 import sys
 import threading
+import types
 from functools import cache
 from pathlib import Path
 
@@ -147,6 +148,17 @@ def _filter_py(log_e, p0, AT, index, lengths, alpha, log_z):
         log_z[i] = total
 
 
+def _kernel(name: str):
+    """The compiled filter (numba caches it beside this file)."""
+    if name not in _compiled:
+        with _lock:
+            if name not in _compiled:
+                import numba
+
+                _compiled[name] = numba.njit(cache=True, nogil=True)(_filter_py)
+    return _compiled[name]
+
+
 # ---- the compiled Viterbi: one recursion source (viterbi_passes), a reader per route -------
 
 # numba options of the array reader's functions (see viterbi_passes): "always" inlines
@@ -178,7 +190,8 @@ def emit(src, t, le):
         le[k] = log_e[t, k]
 
 
-def viterbi_entries(reader: str, directory: Path | None, namespace: dict | None = None):
+def viterbi_entries(reader: str, directory: Path | None,
+                    namespace: dict | None = None) -> types.ModuleType:
     """The Viterbi recursions (`fabdsl.engine.viterbi_passes`) instantiated for a reader.
 
     Parameters
@@ -219,7 +232,7 @@ def _passes_text() -> str:
     return (Path(__file__).parent / "viterbi_passes.py").read_text(encoding="utf-8")
 
 
-def _array_module():
+def _array_module() -> types.ModuleType:
     """The recursions with the array reader (cached where the compiled E-step is)."""
     if "viterbi" not in _compiled:
         from . import fb_compiled, fb_driver
@@ -229,17 +242,6 @@ def _array_module():
                 reader = fb_driver.reader_text(source, emit, jit=_ARRAY_JIT)
                 _compiled["viterbi"] = viterbi_entries(reader, fb_compiled._kernel_dir())
     return _compiled["viterbi"]
-
-
-def _kernel(name: str):
-    """The compiled filter (numba caches it beside this file)."""
-    if name not in _compiled:
-        with _lock:
-            if name not in _compiled:
-                import numba
-
-                _compiled[name] = numba.njit(cache=True, nogil=True)(_filter_py)
-    return _compiled[name]
 
 
 def _index(index, A, shape) -> np.ndarray:
@@ -272,8 +274,9 @@ def viterbi_compiled(log_e, log_p0, A, index, lengths,
                        lengths, split_min)
 
 
-def run_viterbi(module, data: tuple, shape: tuple[int, int], log_p0, A, index, lengths,
-                split_min: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def run_viterbi(module: types.ModuleType, data: tuple, shape: tuple[int, int], log_p0, A,
+                index, lengths, split_min: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """The MAP path and its log-probability, by the recursions of `module` (one of
     `viterbi_entries`) on the reader's arrays `data`.
 
