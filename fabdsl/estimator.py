@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .errors import FabdslError
+from .persist import ModelByReference
 
 __all__ = ["FABPS", "Sequences"]
 
@@ -73,7 +74,7 @@ class Sequences:
         return f"Sequences({d.n_sequences} sequences, {d.n_steps} steps, {d.source})"
 
 
-class FABPS:
+class FABPS(ModelByReference):
     """Estimator-style FABPS: ``FABPS(model, ...).fit(data)``, scikit-learn's conventions.
 
     Every parameter is stored unchanged by ``__init__``; `fit` checks them (an invalid
@@ -261,20 +262,6 @@ class FABPS:
         seed = self.random_state if random_state is None else random_state
         return self._fitted().sample(n, T, seed)
 
-    # ---- pickling: the model travels as its source (fabdsl.persist) -------------------------
-    def __getstate__(self) -> dict:
-        from .persist import model_reference
-
-        state = dict(self.__dict__)
-        state["model"] = model_reference(self.model)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        from .persist import rebuild_model
-
-        state = dict(state)
-        state["model"] = rebuild_model(state["model"])
-        self.__dict__.update(state)
 
 
 def _data(X):

@@ -124,3 +124,19 @@ def load_result(path_or_dict, model):
 def _number(value) -> float:
     """A JSON number (null, as written for a non-finite value, is NaN)."""
     return float("nan") if value is None else float(value)
+
+
+class ModelByReference:
+    """Pickling for an object holding a compiled model as ``self.model``: the model travels
+    as its source and hash (`model_reference`) and is rebuilt on unpickling
+    (`rebuild_model`), never as generated functions. `FitResult` and `FABPS` use it."""
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["model"] = model_reference(self.model)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        state["model"] = rebuild_model(state["model"])
+        self.__dict__.update(state)

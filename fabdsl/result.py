@@ -15,6 +15,7 @@ from .errors import FabdslError
 from .guards import check_finite_result
 from .io.atomic import write_atomic
 from .io.params import params_to_json
+from .persist import ModelByReference
 
 FORMAT_VERSION = 1
 
@@ -26,7 +27,7 @@ RUN_DEPENDENT = ("seconds", "options.jobs", "grid[].seconds")
 
 
 @dataclass
-class FitResult:
+class FitResult(ModelByReference):
     """A fitted model. Read the selection from the attributes; `save` writes the result file.
 
     Attributes
@@ -147,20 +148,6 @@ class FitResult:
         the data file's arrays, ``states`` as indices into `state_values`."""
         return self.decoder().sample(n, T, seed)
 
-    # ---- pickling: the model travels as its source, never as generated functions -----------
-    def __getstate__(self) -> dict:
-        from .persist import model_reference
-
-        state = dict(self.__dict__)
-        state["model"] = model_reference(self.model)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        from .persist import rebuild_model
-
-        state = dict(state)
-        state["model"] = rebuild_model(state["model"])
-        self.__dict__.update(state)
 
     def parameters(self) -> dict:
         """The fitted parameters as in the result file.

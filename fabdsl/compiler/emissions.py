@@ -20,7 +20,23 @@ def floor_of(spread: np.ndarray) -> np.ndarray:
     return 1e-3 * np.where(spread > 0, spread, 1.0)
 
 
-class FamilyEmission(Emission):
+class ObservedRows:
+    """The hooks every emission holding its observed rows as ``self.x`` shares: the
+    column's sums and spread over this part's rows, and the scale floor from the spread
+    of all parts (`floor_of`)."""
+
+    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
+        """The smallest scale the M-step may return, from the data's spread (all parts)."""
+        return floor_of(spread)
+
+    def column_sums(self) -> tuple[int, np.ndarray]:
+        return len(self.x), self.x.sum(axis=0)
+
+    def column_spread(self, mean: np.ndarray) -> np.ndarray:
+        return ((self.x - mean) ** 2).sum(axis=0)
+
+
+class FamilyEmission(ObservedRows, Emission):
     """One plain family's term of the per-step emission, on its data column.
 
     Its M-step is a family's `solve` on sums over the rows (`partial`), so the same code
@@ -89,9 +105,6 @@ class FamilyEmission(Emission):
             return ("centres",)
         return ("statistics", np.zeros((K, self.fam.width)))
 
-    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
-        """The smallest scale the M-step may return, from the data's spread (all parts)."""
-        return floor_of(spread)
 
     # ---- the fused E-step (the `fused` kernel of fabdsl.engine.parts) -------------------
     def fusable(self) -> bool:
@@ -137,9 +150,3 @@ class FamilyEmission(Emission):
         from .fused import expected_log_density
 
         return expected_log_density(self.fam, sums.result, values, sums.centres, params)
-
-    def column_sums(self) -> tuple[int, np.ndarray]:
-        return len(self.x), self.x.sum(axis=0)
-
-    def column_spread(self, mean: np.ndarray) -> np.ndarray:
-        return ((self.x - mean) ** 2).sum(axis=0)

@@ -24,6 +24,7 @@ from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
 from ..reductions import column_sums
+from .emissions import ObservedRows
 from .family import CompiledFamily
 
 J_SYMBOL = sp.Symbol("J_k", integer=True, positive=True)
@@ -173,7 +174,7 @@ class _Posterior:
         self.lse, self.r, self.neg_entropy = lse, r, neg_entropy
 
 
-class MixtureEmission(Emission):
+class MixtureEmission(ObservedRows, Emission):
     """A mixture family on its data column: the engine's nested-emission hooks.
 
     The M-step is `solve` on sums of `partial` over the rows, each part computing the
@@ -553,17 +554,6 @@ class MixtureEmission(Emission):
             new[key][k, j] = 0.0
         new["weights"][k] /= new["weights"][k].sum()
         return new
-
-    # ---- the data's spread (the scale floor on sharded data) ----------------------------
-    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
-        return 1e-3 * np.where(spread > 0, spread, 1.0)
-
-    def column_sums(self) -> tuple[int, np.ndarray]:
-        return len(self.x), self.x.sum(axis=0)
-
-    def column_spread(self, mean: np.ndarray) -> np.ndarray:
-        return ((self.x - mean) ** 2).sum(axis=0)
-
 
 class LocalSums:
     """``reduce(name, *args)`` over data held in one piece: the emission's `partial` on

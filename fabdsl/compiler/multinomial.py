@@ -10,6 +10,7 @@ from scipy.special import gammaln
 
 from ..engine.problem import Emission
 from ..errors import FabdslError, ModelError
+from .emissions import ObservedRows
 from .mixture import LocalSums
 
 
@@ -67,7 +68,7 @@ class CompiledMultinomial:
         return rng.multinomial(self.family.trials, rows["probs"]).astype(float)
 
 
-class MultinomialEmission(Emission):
+class MultinomialEmission(ObservedRows, Emission):
     """Multinomial counts on their data columns; the M-step from summed weighted counts."""
 
     distributable = True
@@ -119,9 +120,3 @@ class MultinomialEmission(Emission):
 
     def scale_floor(self, spread: np.ndarray) -> np.ndarray:
         return np.ones_like(spread)  # no scale parameter
-
-    def column_sums(self) -> tuple[int, np.ndarray]:
-        return len(self.x), self.x.sum(axis=0)
-
-    def column_spread(self, mean: np.ndarray) -> np.ndarray:
-        return ((self.x - mean) ** 2).sum(axis=0)

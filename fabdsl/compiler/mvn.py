@@ -11,6 +11,7 @@ import numpy as np
 
 from ..engine.problem import Emission
 from ..errors import FabdslError, ModelError
+from .emissions import ObservedRows
 from .mixture import LocalSums
 
 LOG_2PI = float(np.log(2 * np.pi))
@@ -82,7 +83,7 @@ def log_density_rows(x: np.ndarray, loc: np.ndarray, cov: np.ndarray) -> np.ndar
     return (-0.5 * (d * LOG_2PI + logdet[:, None] + (z**2).sum(axis=1))).T
 
 
-class MultivariateNormalEmission(Emission):
+class MultivariateNormalEmission(ObservedRows, Emission):
     """The full-covariance Normal on its data column; the M-step from summed moments."""
 
     distributable = True
@@ -140,15 +141,6 @@ class MultivariateNormalEmission(Emission):
             empty = S0 <= 1e-300
             loc[empty], cov[empty] = previous["loc"][empty], previous["cov"][empty]
         return {"loc": loc, "cov": cov}
-
-    def scale_floor(self, spread: np.ndarray) -> np.ndarray:
-        return 1e-3 * np.where(spread > 0, spread, 1.0)
-
-    def column_sums(self) -> tuple[int, np.ndarray]:
-        return len(self.x), self.x.sum(axis=0)
-
-    def column_spread(self, mean: np.ndarray) -> np.ndarray:
-        return ((self.x - mean) ** 2).sum(axis=0)
 
 
 def _floored(cov: np.ndarray, floor: float) -> np.ndarray:
