@@ -52,16 +52,14 @@ def source(data, i):
     return xs[i], seen[i], coef
 
 
-def emit(src, t, le):
-    """The family's log-density of step t for each state."""
+def emit(src, t, k):
+    """The family's log-density of step t for state k; 0 at a missing observation (it
+    explains nothing)."""
     xs, seen, coef = src
-    K = le.shape[0]
-    if seen[t]:
-        for k in range(K):
-            le[k] = logpdf(xs, t, coef, k)
-    else:  # a missing observation explains nothing
-        for k in range(K):
-            le[k] = 0.0
+    # evaluated at a missing step too (on NaN, harmless) and then selected: a branch
+    # around the evaluation made the forward pass a third slower
+    v = logpdf(xs, t, coef, k)
+    return v if seen[t] else 0.0
 
 
 def _module(fused):

@@ -514,7 +514,7 @@ data = decoder.data({"observations": rng.normal(0, 2, size=(2, T)),
                      "lengths": np.array([T, 40])})
 fused = inference_fused.fused_viterbi(decoder, data, split_min=1000)
 entries = ("_viterbi", "_split_forward", "_split_backward", "_trace_back",
-           "_split_trace_forward")
+           "_trace_forward")
 modules = [decoding._array_module(), *inference_fused._modules.values()]
 stats = [{"hits": sum(getattr(m, e).stats.cache_hits.values()),
           "misses": sum(getattr(m, e).stats.cache_misses.values())}

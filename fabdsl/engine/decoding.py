@@ -162,7 +162,7 @@ def _kernel(name: str):
 # ---- the compiled Viterbi: one recursion source (viterbi_passes), a reader per route -------
 
 # numba options of the array reader's functions (see viterbi_passes): "always" inlines
-# the copy into the recursions, as the fused reader's evaluation is
+# the read into the recursions, as the fused reader's evaluation is
 _ARRAY_JIT = """{
     "source": {},
     "emit": {"inline": "always"},
@@ -183,11 +183,9 @@ def source(data, i):
     return (data[0][i],)
 
 
-def emit(src, t, le):
-    """The array reader: step t's row of the sequence's log emissions."""
-    log_e = src[0]
-    for k in range(le.shape[0]):
-        le[k] = log_e[t, k]
+def emit(src, t, k):
+    """The array reader: step t's log emission of state k."""
+    return src[0][t, k]
 
 
 def viterbi_entries(reader: str, directory: Path | None,
@@ -341,12 +339,12 @@ def _viterbi_split(module, data, i, log_p0, log_A, log_AT, idx, L, path) -> floa
     m = L // 2
     K = len(log_p0)
     delta, beta = np.empty((m + 1, K)), np.empty((L - m, K))
-    _in_threads((module._split_forward, (data, i, log_p0, log_A, idx, m, delta)),
-                (module._split_backward, (data, i, log_AT, idx, m, L, beta)))
+    _in_threads((module._split_forward, (data, i, log_p0, log_AT, idx, m, delta)),
+                (module._split_backward, (data, i, log_A, idx, m, L, beta)))
     total = delta[m] + beta[0]
     s = int(np.argmax(total))
     _in_threads((module._trace_back, (delta, log_AT, idx, m, s, path)),
-                (module._split_trace_forward, (data, i, beta, log_A, idx, m, L, s, path)))
+                (module._trace_forward, (beta, log_A, idx, m, L, s, path)))
     return float(total[s])
 
 

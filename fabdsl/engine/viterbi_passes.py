@@ -10,7 +10,9 @@ the calls below resolve, through its globals, to that reader's functions:
 
 - ``source(data, i) -> src``: what the reader needs of sequence i (a tuple), from its
   arrays ``data``;
-- ``emit(src, t, le)``: ``le[k] = log e[t, k]``, step t's log emissions, for k < K.
+- ``emit(src, t, k) -> float``: log e[t, k], step t's log emission of state k. One
+  scalar per call, inlined where it is used: filling a row buffer first took twice as
+  long (the compiler must then assume its stores may alias the recursion's arrays).
 
 The array route's reader (`fabdsl.engine.decoding`) copies a row of a precomputed
 (n, T, K) array, ``src = (log_e[i],)``; the fused route's (`fabdsl.inference_fused`)
@@ -32,51 +34,46 @@ _JIT = {
     "_viterbi": {},
     "_split_forward": {},
     "_split_backward": {},
-    "_split_trace_forward": {},
 }
 
 # Bound in each generated module: the reader's functions
 source = emit = None
 
 
-def _forward(src, log_p0, log_A, idx, m, delta):
+def _forward(src, log_p0, log_AT, idx, m, delta):
     """delta[t, j] = max over paths into (t, j) of log p(path, data up to t), t <= m."""
     K = log_p0.shape[0]
-    le = np.empty(K)
-    emit(src, 0, le)
     for k in range(K):
-        delta[0, k] = log_p0[k] + le[k]
+        delta[0, k] = log_p0[k] + emit(src, 0, k)
     for t in range(1, m + 1):
-        emit(src, t, le)
-        a = log_A[idx[t]]
+        a = log_AT[idx[t]]  # a[j, h] = log p(j | h): the from-state innermost
         for j in range(K):
-            delta[t, j] = -np.inf
-        # the loop over the to-state j innermost, along a row of a, and max() rather
-        # than a branch: the compiler vectorises it (3 times faster at K = 8)
-        for h in range(K):
-            d = delta[t - 1, h]
-            for j in range(K):
-                delta[t, j] = max(delta[t, j], d + a[h, j])
-        for j in range(K):
-            delta[t, j] += le[j]
+            # a running maximum in a register, not in delta: stores into delta inside
+            # the loop (which the compiler must assume may alias a) took twice as long
+            best = -np.inf
+            for h in range(K):
+                v = delta[t - 1, h] + a[j, h]
+                best = v if v > best else best
+            delta[t, j] = best + emit(src, t, j)
 
 
-def _backward(src, log_AT, idx, m, L, beta):
-    """beta[t - m, h] = max over paths from (t, h) of log p(data after t | s_t = h),
-    m <= t < L."""
+def _backward(src, log_A, idx, m, L, beta):
+    """beta[0, h] = max over paths from (m, h) of log p(data after m | s_m = h); for
+    m < t < L, beta[t - m, j] is that maximum from (t, j) plus step t's log emission, the
+    sum `_trace_forward` reads (so that it evaluates no emission)."""
     K = beta.shape[1]
-    le = np.empty(K)
     for k in range(K):
         beta[L - 1 - m, k] = 0.0
     for t in range(L - 2, m - 1, -1):
-        emit(src, t + 1, le)
-        a = log_AT[idx[t + 1]]  # a[j, h] = log p(j | h): the from-state innermost
-        for h in range(K):
-            beta[t - m, h] = -np.inf
         for j in range(K):
-            g = le[j] + beta[t + 1 - m, j]
-            for h in range(K):
-                beta[t - m, h] = max(beta[t - m, h], g + a[j, h])
+            beta[t + 1 - m, j] += emit(src, t + 1, j)
+        a = log_A[idx[t + 1]]  # a[h, j] = log p(j | h): the to-state innermost
+        for h in range(K):
+            best = -np.inf
+            for j in range(K):
+                v = beta[t + 1 - m, j] + a[h, j]
+                best = v if v > best else best
+            beta[t - m, h] = best
 
 
 def _trace_back(delta, log_AT, idx, m, s, path):
@@ -97,18 +94,17 @@ def _trace_back(delta, log_AT, idx, m, s, path):
         path[t - 1] = s
 
 
-def _trace_forward(src, beta, log_A, idx, m, L, s, path):
-    """The path from its state s at m on to step L - 1 through the stored betas."""
+def _trace_forward(beta, log_A, idx, m, L, s, path):
+    """The path from its state s at m on to step L - 1 through the sums `_backward`
+    stored."""
     K = beta.shape[1]
-    le = np.empty(K)
     path[m] = s
     for t in range(m, L - 1):
-        emit(src, t + 1, le)
         a = log_A[idx[t + 1]]
         best = -np.inf
         arg = 0
         for j in range(K):
-            v = a[s, j] + le[j] + beta[t + 1 - m, j]
+            v = beta[t + 1 - m, j] + a[s, j]
             if v > best:
                 best = v
                 arg = j
@@ -126,7 +122,7 @@ def _viterbi(data, log_p0, log_A, log_AT, index, lengths, path, log_prob):
         L = lengths[i]
         if L == 0:
             continue
-        _forward(source(data, i), log_p0, log_A, index[i], L - 1, delta)
+        _forward(source(data, i), log_p0, log_AT, index[i], L - 1, delta)
         s = 0
         for k in range(1, K):
             if delta[L - 1, k] > delta[L - 1, s]:
@@ -138,13 +134,10 @@ def _viterbi(data, log_p0, log_A, log_AT, index, lengths, path, log_prob):
 # One long sequence i on two threads (`fabdsl.engine.decoding.viterbi_compiled`): the
 # forward over [0, m] beside the backward over [m, L), then the two traces from m
 
-def _split_forward(data, i, log_p0, log_A, idx, m, delta):
-    _forward(source(data, i), log_p0, log_A, idx, m, delta)
+def _split_forward(data, i, log_p0, log_AT, idx, m, delta):
+    _forward(source(data, i), log_p0, log_AT, idx, m, delta)
 
 
-def _split_backward(data, i, log_AT, idx, m, L, beta):
-    _backward(source(data, i), log_AT, idx, m, L, beta)
+def _split_backward(data, i, log_A, idx, m, L, beta):
+    _backward(source(data, i), log_A, idx, m, L, beta)
 
-
-def _split_trace_forward(data, i, beta, log_A, idx, m, L, s, path):
-    _trace_forward(source(data, i), beta, log_A, idx, m, L, s, path)
