@@ -345,8 +345,12 @@ def run_plot(args) -> int:
     result = api.read_result(args.result)
     truth = api.read_result(args.truth, what="truth file") if args.truth else None
     out = Path(args.out)
-    if not out.is_dir():
-        raise FabdslError(f"--out {out}: no such folder")
+    if out.exists() and not out.is_dir():
+        raise FabdslError(f"--out {out}: not a folder")
+    try:  # a folder of figures, named by the user: made as `mkdir -p` would
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FabdslError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
     if args.data is not None and args.model is None:
         raise FabdslError("--data needs --model: the sequence plots need the model the result "
                           "was fitted with")

@@ -309,6 +309,14 @@ def plot_sequence(result, data, i: int = 0, model=None, title: str | None = None
     return fig
 
 
+def _matched_states(truth: np.ndarray, post: np.ndarray) -> np.ndarray:
+    """For each step, the fitted state that holds most posterior mass over the steps whose
+    true state is that step's: (L,) indices into the posterior's states."""
+    mass = np.zeros((int(truth.max()) + 1, post.shape[1]))
+    np.add.at(mass, truth, post)
+    return mass.argmax(axis=1)[truth]
+
+
 # ---- densities from the compiled model, for any family -----------------------------------------
 
 def _decoder(result, model=None, what: str = "plot"):
@@ -568,9 +576,13 @@ def plot_posterior(result, data, i: int = 0, model=None, title: str | None = Non
     bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
     bottom.plot(t, rank[path], color="C3", lw=1, label="Viterbi path")
     if one.states is not None:
-        true_vals = decoder.model.values[np.asarray(one.states[0, :L], dtype=int)]
-        rows = np.abs(values[order][None, :] - true_vals[:, None]).argmin(axis=1)
-        bottom.plot(t, rows, "o", color="C1", ms=2.5, label="true state")
+        # the data's states are positions in the simulator's list, whose labels need not
+        # be the fitted states' (an HMM's values are only labels): each true state is drawn
+        # on the row of the fitted state holding most of its posterior mass
+        truth = np.asarray(one.states[0, :L], dtype=int)
+        rows = rank[_matched_states(truth, post)]
+        bottom.plot(t, rows, "o", color="C1", ms=2.5,
+                    label="true state (matched by posterior mass)")
     bottom.set_ylabel("state value")
     bottom.set_xlabel("t")
     bottom.legend(fontsize=7, loc="upper right")

@@ -116,6 +116,21 @@ def test_posterior_has_a_colour_bar_and_the_viterbi_path(hmm_fit):
     np.testing.assert_array_equal(order[drawn.get_ydata().astype(int)], path)
 
 
+def test_true_states_are_drawn_on_the_fitted_state_that_holds_their_mass(hmm_fit):
+    """A fit's labels are not the simulator's (the Gaussian HMM keeps values 2, 4, 6 of
+    its candidates for the truth's 1, 2, 3): on well-separated states each true state
+    lands on the fitted state the posterior gives it, so the dots follow the MAP path."""
+    truth = np.array([0, 0, 1, 1, 2, 2, 1])
+    post = np.eye(3)[[2, 2, 0, 0, 1, 1, 0]] * 0.9 + 0.1 / 3
+    np.testing.assert_array_equal(plot._matched_states(truth, post), [2, 2, 0, 0, 1, 1, 0])
+    result, sim = hmm_fit
+    fig = plot.plot_posterior(result, sim, i=2)
+    bottom = fig.axes[1]
+    lines = {ln.get_label(): ln.get_ydata() for ln in bottom.get_lines()}
+    dots = lines["true state (matched by posterior mass)"]
+    assert np.mean(dots == lines["Viterbi path"]) > 0.9
+
+
 def test_trace_move_labels_stay_inside_the_axes_below_the_title():
     sim = fd.simulate(SYNTHETIC, TRUTH, n=30, T=30, seed=3)
     result = fd.fit(SYNTHETIC, sim, restarts=1, max_states=5)

@@ -97,8 +97,12 @@ def test_cli_plot_errors(normal_fit, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "missing.json: no such file" in err and "Traceback" not in err
     normal_fit.save(tmp_path / "r.json")
-    assert main(["plot", str(tmp_path / "r.json"), "--out", str(tmp_path / "nope")]) == 2
-    assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["plot", str(tmp_path / "r.json"), "--out", str(tmp_path / "file")]) == 2
+    assert "file: not a folder" in capsys.readouterr().err
+    assert main(["plot", str(tmp_path / "r.json"), "--out", str(tmp_path / "new" / "figs")]) == 0
+    assert _is_png(tmp_path / "new" / "figs" / "trace.png")
+    capsys.readouterr()
     assert main(["plot", str(tmp_path / "r.json"), "--out", str(tmp_path),
                  "--data", "x.npz"]) == 2
     assert "--data needs --model" in capsys.readouterr().err
