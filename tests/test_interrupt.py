@@ -114,8 +114,11 @@ def test_interrupt_during_a_write_removes_the_temporary_file(tmp_path):
 
 def test_the_library_keeps_python_default_handler():
     """`import fabdsl` in a program installs nothing; only the command line does."""
-    code = ("import signal, fabdsl, fabdsl.api; "
-            "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)")
+    # compared with the handler before the import, not with Python's default: a child of
+    # a shell's background job starts with SIGINT ignored, and Python then keeps it so
+    code = ("import signal; before = signal.getsignal(signal.SIGINT); "
+            "import fabdsl, fabdsl.api; "
+            "print(signal.getsignal(signal.SIGINT) is before)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, check=True)
     assert proc.stdout.strip() == "True"
