@@ -326,9 +326,12 @@ class CompiledFamily:
         """Fixed parameters must satisfy their constraints at every state value."""
         for name, (value, constraint) in self.fixed.items():
             entries = value if isinstance(value, list) else [value]
-            arr = np.array(
-                [[float(sp.sympify(e).subs(self.s, v)) for e in entries] for v in values]
-            )
+            # one vectorised evaluation per entry over all values: a sympy substitution per
+            # state took 49 s at K = 100000
+            values = np.asarray(values, dtype=float)
+            arr = np.stack([np.broadcast_to(np.asarray(
+                sp.lambdify(self.s, sp.sympify(e), "numpy")(values), dtype=float),
+                values.shape) for e in entries], axis=1)
             ok = constraint.feasible(arr if isinstance(value, list) else arr[:, 0])
             if not np.all(ok):
                 bad = values[~np.atleast_1d(ok)][0]
