@@ -217,19 +217,6 @@ def check_all(fam, got, ref):
         close(mine, theirs)
 
 
-@pytest.fixture(params=["serial", "threads"])
-def mode(request, monkeypatch):
-    """On the calling thread, or the threaded modes however small the problem: chunks of
-    sequences (at least as many sequences as threads) or a sequence split in two."""
-    if request.param == "threads":
-        import numba
-
-        if numba.get_num_threads() < 2:
-            pytest.skip("one numba thread")
-        monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
-    return request.param
-
-
 # ---- the tests ------------------------------------------------------------------------------
 
 
@@ -247,9 +234,21 @@ def test_index_and_tilt(name):
     check_all(fam, got, ref)
 
 
-@pytest.mark.parametrize("name", ["normal (gaussian_hmm.py)", "categorical"])
-def test_threaded_modes(name, mode):
-    """Chunks of sequences, then one sequence split between two threads."""
+# The threaded entries are one template for every reader, and compiling them costs up to
+# a minute per family: they run for one family, the serial ones for two
+@pytest.mark.parametrize("name, mode", [("normal (gaussian_hmm.py)", "serial"),
+                                        ("normal (gaussian_hmm.py)", "threads"),
+                                        ("categorical", "serial")])
+def test_threaded_modes(name, mode, monkeypatch):
+    """On the calling thread, or the threaded modes however small the problem: chunks of
+    sequences (at least as many sequences as threads), then one sequence split between
+    two threads."""
+    if mode == "threads":
+        import numba
+
+        if numba.get_num_threads() < 2:
+            pytest.skip("one numba thread")
+        monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
     for lengths in (LENGTHS, [40]):
         fam, got, ref = run_both(name, seed=3, K=3, M=2, lengths=lengths, tilt=True)
         check_all(fam, got, ref)
@@ -275,9 +274,9 @@ def test_serial_only_is_respected(monkeypatch):
     of the threaded run: the mode (chunks, or one sequence split in two) follows the
     data, and only whether its pieces run on two threads follows serial_only."""
     monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
-    threaded = run_both("categorical", 5, lengths=[30])[1]
+    threaded = run_both("normal (gaussian_hmm.py)", 5, lengths=[30])[1]
     monkeypatch.setattr(fb_driver, "_SERIAL_ONLY", True)
-    serial = run_both("categorical", 5, lengths=[30])[1]
+    serial = run_both("normal (gaussian_hmm.py)", 5, lengths=[30])[1]
     assert np.array_equal(threaded.log_z, serial.log_z)
     assert np.array_equal(threaded.stats, serial.stats)
 
