@@ -65,6 +65,7 @@ _EXPORTS = {
     "ActionForecast": ".inference", "Decoder": ".inference", "Decoding": ".inference",
     "Agent": ".agent", "AgentBatch": ".agent", "Environment": ".agent",
     "Evaluation": ".agent", "evaluate": ".agent", "evaluate_oracle": ".agent",
+    "evaluate_offline": ".offline", "OfflineEvaluation": ".offline",
     "fit_bic": ".baselines", "fit_cv": ".baselines",
 }
 

@@ -308,7 +308,8 @@ def _weights_info(model, engine: Engine) -> dict:
 
 
 def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
-             record_rewards: bool = False, source: str = "parameters") -> dict[str, np.ndarray]:
+             record_rewards: bool = False, source: str = "parameters",
+             record_propensities: bool = False) -> dict[str, np.ndarray]:
     """Simulate sequences from a model with given parameters (the expert sees the state:
     a_t ~ π_{s_t}).
 
@@ -327,12 +328,17 @@ def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
         reward expression).
     source
         A dict's origin, named in error messages.
+    record_propensities
+        Also return ``propensities``: the logger's probability (discrete action) or density
+        (continuous) π_{s_t}(a_t) of each simulated action at its true state, which
+        `fd.evaluate_offline` reads (a model with an action).
 
     Returns
     -------
     dict of arrays
         The data file's keys: ``observations``, ``actions`` (with an action), ``states``
-        (indices into the model's declared values) and ``rewards`` if asked for.
+        (indices into the model's declared values), and ``rewards`` and ``propensities``
+        if asked for.
     """
     model = load_model(model)
     if isinstance(params, (str, Path)):
@@ -343,7 +349,8 @@ def simulate(model, params: dict | str | Path, n: int, T: int, seed: int = 0,
     if not (isinstance(seed, (int, np.integer)) and seed >= 0):
         raise FabdslError(f"seed must be an integer of at least 0, got {seed!r}")
     states, values = params_from_json(model, params, source)
-    return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards)
+    return _simulate(model, states, values, n, T, np.random.default_rng(seed), record_rewards,
+                     record_propensities)
 
 
 # the estimator lives in its own module; `fabdsl.api.FABPS` stays its name here too

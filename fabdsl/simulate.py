@@ -9,8 +9,10 @@ from .guards import check_simulate_memory
 
 
 def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
-             rng: np.random.Generator, record_rewards: bool = False) -> dict[str, np.ndarray]:
-    """Arrays of the data contract: observations, actions (if any), states, rewards (opt.).
+             rng: np.random.Generator, record_rewards: bool = False,
+             record_propensities: bool = False) -> dict[str, np.ndarray]:
+    """Arrays of the data contract: observations, actions (if any), states, rewards (opt.),
+    propensities (opt.: the logger's probability or density π_{s_t}(a_t) of each action).
 
     `states` are indices into the model's state values; `states` in the output are indices
     into those same declared values (0-based).
@@ -41,7 +43,25 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
         del draws["action"]
     if record_rewards and compiled.reward_kind == "expression":
         out["rewards"] = _rewards(compiled, values[hidden], draws)
+    if record_propensities and compiled.policy is not None:
+        out["propensities"] = _propensities(compiled, values, hidden, params, draws)
     return out
+
+
+def _propensities(compiled, values, hidden, params, draws) -> np.ndarray:
+    """π_{s_t}(a_t) of each drawn action at its true state, (n, T): the logger's own
+    probability (discrete) or density (continuous), as off-policy evaluation reads it."""
+    n, T = hidden.shape
+    flat = hidden.reshape(-1)
+    actions = draws["action"].reshape(n * T, -1)
+    out = np.empty(n * T)
+    pol = params["emissions"][1]
+    for k in np.unique(flat):  # a loop over states, each vectorised over its steps
+        rows = flat == k
+        log_d = compiled.policy.log_density(actions[rows], values[[k]],
+                                            {p: np.asarray(v)[[k]] for p, v in pol.items()})
+        out[rows] = np.exp(np.asarray(log_d)[:, 0])
+    return out.reshape(n, T)
 
 
 def _rows(params: dict, s: np.ndarray) -> dict:

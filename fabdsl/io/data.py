@@ -23,7 +23,8 @@ from .tables import (
     read_table,
 )
 
-KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed")
+KNOWN_KEYS = ("actions", "observations", "rewards", "lengths", "states", "features", "seed",
+              "propensities")
 
 
 @dataclass
@@ -43,6 +44,8 @@ class Dataset:
         were mapped to (only for a table with strings in a discrete column)
     streams : name -> (n, T, width) float, NaN where missing: the observation streams
         after the first (`model.observation` called again), by their data keys
+    propensities : (n, T) float or None: the logger's probability (discrete action) or
+        density (continuous) of each logged action; read only by off-policy evaluation
     """
 
     observations: np.ndarray
@@ -54,6 +57,7 @@ class Dataset:
     features: np.ndarray | None = None
     categories: dict = dataclasses.field(default_factory=dict)
     streams: dict = dataclasses.field(default_factory=dict)
+    propensities: np.ndarray | None = None
 
     @property
     def n_sequences(self) -> int:
@@ -85,7 +89,8 @@ class Dataset:
             self, observations=rows(self.observations), actions=rows(self.actions),
             lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
             features=rows(self.features), source=f"{self.source} ({label})",
-            streams={k: rows(v) for k, v in self.streams.items()})
+            streams={k: rows(v) for k, v in self.streams.items()},
+            propensities=rows(self.propensities))
 
 
 def concatenate(parts: list[Dataset], source: str) -> Dataset:
@@ -112,7 +117,8 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
                for k in parts[0].streams}
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
-                   stack("states", 0), source, stack("features", 0.0), categories, streams)
+                   stack("states", 0), source, stack("features", 0.0), categories, streams,
+                   stack("propensities", 1.0))
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -293,8 +299,38 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         _check_domain(actions, mask, act_var, source, "actions")
     for var in getattr(decl, "streams", []):
         _check_domain(streams[var.key], mask, var, source, var.key)
+    propensities = _propensities(arrays, act_var, (n, T), mask, source)
     obs = np.where(mask[..., None], obs, np.nan)
-    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams)
+    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams,
+                   propensities=propensities)
+
+
+def _propensities(arrays, act_var, shape, mask, source) -> np.ndarray | None:
+    """The logger's probability or density of each logged action: finite and > 0 inside
+    every sequence, and at most 1 for a discrete action (a probability)."""
+    props = arrays.get("propensities")
+    if props is None:
+        return None
+    key = key_name(source, "propensities")
+    if act_var is None:
+        raise DataError(f"{source}: {key} given, but the model declares no action")
+    props = np.asarray(props, dtype=float)
+    if props.shape != shape:
+        raise DataError(f"{source}: {key} needs shape {shape} (one value per logged action), "
+                        f"got {props.shape}")
+    discrete = act_var.space.discrete
+    checks = [(~np.isfinite(props), "is not finite (NaN or infinite)"),
+              (props <= 0, "is not positive: a logged action must have had a positive "
+                           "probability (or density) under the logger")]
+    if discrete:
+        checks.append((props > 1, "is above 1, but the action is discrete: a propensity is "
+                                  "the probability of the logged action"))
+    for bad, why in checks:
+        bad = bad & mask
+        if bad.any():
+            i, t = np.argwhere(bad)[0]
+            raise DataError(f"{source}: {key} {why}: {props[i, t]!r} at {place(source, i, t)}")
+    return np.where(mask, props, 1.0)
 
 
 def _stream(arrays, var, shape, mask, source) -> np.ndarray:
