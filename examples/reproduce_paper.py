@@ -12,6 +12,15 @@ simulated from models/helicopter.py.
 
     PYTHONPATH=. python examples/reproduce_paper.py            # the full protocol (long)
     PYTHONPATH=. python examples/reproduce_paper.py --quick    # 2 sizes, 2 trials (minutes)
+    PYTHONPATH=. python examples/reproduce_paper.py --only offline   # issue 15's table
+
+``--only offline`` runs the off-policy validation alone (docs/offline-evaluation.md): for
+n·T in ``--offline-sizes`` and ``--offline-trials`` data sets each, the wFIC, FIC and BIC
+policies (single-Gaussian model) judged from the logs by `fd.evaluate_offline` beside their
+value in the true environment. Each data set's rows are appended to
+``docs/offline_validation.jsonl`` as they are done, and a rerun skips the data sets already
+there, so an interrupted run loses at most one data set; the table then replaces the
+offline section of results.md.
 
 ``--quick`` also runs BIC with the single-Gaussian model: the K × J grid alone takes about
 45 s per trial at n·T = 1500 on one core.
@@ -329,6 +338,156 @@ def report(rows, sizes, extra, figs) -> str:
     return "\n".join(lines)
 
 
+# ---- issue 15: judging the policies from the logs alone ----------------------------------
+
+OFFLINE_BEGIN = "<!-- offline-evaluation: written by reproduce_paper.py --only offline -->"
+OFFLINE_END = "<!-- end offline-evaluation -->"
+
+
+def offline_trial(models: dict, nT: int, trial: int, args) -> list[dict]:
+    """One data set of the offline validation: three policies, every estimator, the truth."""
+    from fabdsl.offline import ESTIMATORS
+
+    single = models["single"]
+    n = nT // T
+    logs = fd.simulate(single, TRUTH, n=n, T=T, seed=trial, record_rewards=True,
+                       record_propensities=True)
+    # fitted on the data the main protocol fits (no recorded rewards, which would change
+    # wFIC's weights); the rewards and propensities are the logger's, for the estimators
+    train = {k: v for k, v in logs.items() if k not in ("rewards", "propensities")}
+    fits = {}
+    for method in METHODS:
+        t0 = time.perf_counter()
+        if method == "bic":
+            fits[method] = fd.fit_bic(single, train, k_range=range(1, args.max_states + 1),
+                                      seed=trial)
+        else:
+            fits[method] = fd.fit(single, train, criterion=method,
+                                  max_states=args.max_states, seed=trial)
+        fits[method].seconds = time.perf_counter() - t0
+    rows = []
+    for method, res in fits.items():
+        truth = fd.evaluate(res, single, TRUTH, n_agents=args.offline_truth_agents,
+                            n_steps=T, seed=trial, model=res.model)
+        t0 = time.perf_counter()
+        with __import__("warnings").catch_warnings():
+            __import__("warnings").simplefilter("ignore")
+            ev = fd.evaluate_offline(res, logs, behaviour=fits["fic"], seed=trial,
+                                     n_boot=args.offline_boot,
+                                     n_rollouts=args.offline_rollouts)
+        est = {name: {"value": e.value, "lo": e.interval[0], "hi": e.interval[1],
+                      "ess_min": e.ess_min} for name, e in ev.estimates.items()}
+        assert set(est) == set(ESTIMATORS)
+        rows.append({"nT": nT, "n": n, "trial": trial, "method": method, "K": res.n_states,
+                     "behaviour_K": fits["fic"].n_states, "true_value": truth.mean,
+                     "true_stderr": truth.stderr, "truth_agents": truth.n_agents,
+                     "fit_seconds": res.seconds, "offline_seconds": time.perf_counter() - t0,
+                     "estimates": est})
+    return rows
+
+
+def run_offline(args, models: dict, log) -> list[dict]:
+    """Every (n·T, trial) of the offline validation, resumable through the JSONL file."""
+    path = Path(args.offline_jsonl)
+    rows = []
+    if path.exists():
+        rows = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()
+                if line.strip()]
+    done = {(r["nT"], r["trial"]) for r in rows}
+    for nT in args.offline_sizes:
+        for trial in range(1, args.offline_trials + 1):
+            if (nT, trial) in done:
+                continue
+            t0 = time.perf_counter()
+            new = offline_trial(models, nT, trial, args)
+            # one line per row, appended and flushed: a partial run keeps its data sets
+            with open(path, "a", encoding="utf-8") as fh:
+                fh.write("".join(json.dumps(r) + "\n" for r in new))
+                fh.flush()
+                os.fsync(fh.fileno())
+            rows += new
+            log(f"offline n·T={nT:>5} trial {trial:>2}: "
+                + ", ".join(f"{LABEL[r['method']]} true {r['true_value']:.3f} dr "
+                            f"{r['estimates']['dr']['value']:.3f}" for r in new)
+                + f" ({time.perf_counter() - t0:.0f} s)")
+    return rows
+
+
+def offline_stats(rows: list[dict], estimator: str) -> dict:
+    """Bias, RMSE, mean interval width and coverage of one estimator over `rows`."""
+    err = np.array([r["estimates"][estimator]["value"] - r["true_value"] for r in rows])
+    lo = np.array([r["estimates"][estimator]["lo"] for r in rows])
+    hi = np.array([r["estimates"][estimator]["hi"] for r in rows])
+    truth = np.array([r["true_value"] for r in rows])
+    return {"bias": float(err.mean()), "rmse": float(np.sqrt(np.mean(err**2))),
+            "width": float(np.mean(hi - lo)),
+            "coverage": float(np.mean((lo <= truth) & (truth <= hi))), "n": len(rows)}
+
+
+def offline_section(rows: list[dict], settings: dict) -> list[str]:
+    """The offline validation's part of results.md."""
+    from fabdsl.offline import ESTIMATORS
+
+    if not rows:
+        return []
+    sizes = sorted({r["nT"] for r in rows})
+    trials = {nT: len({r["trial"] for r in rows if r["nT"] == nT}) for nT in sizes}
+    lines = [
+        OFFLINE_BEGIN,
+        "## Judging the policies from the logs alone (off-policy evaluation, issue 15)",
+        "",
+        f"`examples/reproduce_paper.py --only offline`. For each n·T, data sets 1..N "
+        f"({', '.join(f'n·T = {k}: {v}' for k, v in trials.items())}) are simulated with seed "
+        f"t as in Table 1 (T = {T}), with the logger's rewards and propensities recorded. "
+        f"**All three policies are fits of the single-Gaussian model** "
+        f"(`models/paper_synthetic.py`; wFIC and FIC from K = 8, BIC over K 1..8), not the "
+        f"mixture model of Tables 1-3 (30-47 s per fit). Each is judged by "
+        f"`fd.evaluate_offline` with the FIC fit of the same logs as the behaviour model "
+        f"(bootstrap {settings['offline_boot']} replicates, {settings['offline_rollouts']} "
+        f"rollouts per step for Q̂, seed t), and its true value is `fd.evaluate` over the same "
+        f"horizon (T = {T}) and start distribution with {settings['offline_truth_agents']} "
+        f"agents (standard error about "
+        f"{np.mean([r['true_stderr'] for r in rows]):.3f}). Bias and RMSE are of the estimate "
+        f"minus the true value; width is the mean width of the 95 % interval; coverage is "
+        f"the share of data sets whose interval holds the true value.",
+        "",
+    ]
+    for nT in sizes:
+        lines += [f"### n·T = {nT}", "",
+                  "| estimator | propensities | policy | bias | RMSE | width | coverage |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, (label, needs, valid) in ESTIMATORS.items():
+            for method in METHODS:
+                sel = [r for r in rows if r["nT"] == nT and r["method"] == method]
+                st = offline_stats(sel, name)
+                shown = label if valid else f"**{label}**"
+                lines.append(f"| {shown} | {'recorded' if needs else 'not used'} | "
+                             f"{LABEL[method]} | {st['bias']:+.3f} | {st['rmse']:.3f} | "
+                             f"{st['width']:.3f} | {st['coverage']:.0%} |")
+        lines.append("")
+    lines += ["Over every policy and size:", "",
+              "| estimator | bias | RMSE | width | coverage |", "|---|---|---|---|---|"]
+    for name, (_, _, valid) in ESTIMATORS.items():
+        st = offline_stats(rows, name)
+        shown = name if valid else f"**{name}** (negative control)"
+        lines.append(f"| {shown} | {st['bias']:+.3f} | {st['rmse']:.3f} | {st['width']:.3f} | "
+                     f"{st['coverage']:.0%} |")
+    secs = np.mean([r["offline_seconds"] for r in rows])
+    lines += ["", f"Mean seconds per `evaluate_offline` call (every estimator): {secs:.1f}.",
+              OFFLINE_END]
+    return lines
+
+
+def splice_offline(text: str, section: list[str]) -> str:
+    """results.md with its offline section replaced (or appended)."""
+    block = "\n".join(section)
+    if OFFLINE_BEGIN in text and OFFLINE_END in text:
+        head, rest = text.split(OFFLINE_BEGIN, 1)
+        tail = rest.split(OFFLINE_END, 1)[1]
+        return head + block + tail
+    return text.rstrip("\n") + "\n\n" + block + "\n"
+
+
 def _write_text(path: Path, text: str) -> None:
     write_atomic(path, lambda fh: fh.write(text.encode()), what="report")
 
@@ -357,17 +516,58 @@ def build_parser() -> argparse.ArgumentParser:
                    help="n·T of section 5.1's single run (default 3000)")
     p.add_argument("--from-json", metavar="JSON", help=argparse.SUPPRESS)  # rewrite the
     # report from an earlier run's results.json (the report's text changed, not the fits)
+    p.add_argument("--only", choices=["offline"],
+                   help="run one section alone: 'offline' is the off-policy validation")
+    p.add_argument("--offline-sizes", type=int, nargs="+", default=[1500, 6000], metavar="NT")
+    p.add_argument("--offline-trials", type=int, default=20, metavar="N")
+    p.add_argument("--offline-boot", type=int, default=500, metavar="B")
+    p.add_argument("--offline-rollouts", type=int, default=8, metavar="M")
+    p.add_argument("--offline-truth-agents", type=int, default=5000, metavar="N")
+    p.add_argument("--offline-jsonl", default=str(ROOT / "docs" / "offline_validation.jsonl"),
+                   metavar="JSONL", help="the offline rows, appended as they are done")
     p.add_argument("--heli-n", type=int, default=20, metavar="N",
                    help="simulated helicopter sequences of 100 steps (default 20)")
     return p
 
 
+def offline_settings(args) -> dict:
+    return {"offline_boot": args.offline_boot, "offline_rollouts": args.offline_rollouts,
+            "offline_truth_agents": args.offline_truth_agents}
+
+
+def keep_offline(text: str, args) -> str:
+    """A rewritten results.md keeps the offline section of the rows already computed."""
+    path = Path(args.offline_jsonl)
+    if not path.exists():
+        return text
+    rows = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()
+            if line.strip()]
+    return splice_offline(text, offline_section(rows, offline_settings(args)))
+
+
+def main_offline(args) -> int:
+    """`--only offline`: the validation rows, then the section spliced into results.md."""
+    bad = [nT for nT in args.offline_sizes if nT < T or nT % T]
+    if bad:
+        raise fd.FabdslError(f"n·T must be a positive multiple of T = {T}, got {bad}")
+    models = {"single": fd.load_model(MODEL)}
+    rows = run_offline(args, models, lambda msg: print(msg, flush=True))
+    out = Path(args.out) / "results.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = out.read_text(encoding="utf-8") if out.exists() else ""
+    _write_text(out, splice_offline(text, offline_section(rows, offline_settings(args))))
+    print(f"wrote the offline section of {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.only == "offline":
+        return main_offline(args)
     if args.from_json:
         saved = json.loads(Path(args.from_json).read_text(encoding="utf-8"))
-        _write_text(Path(args.out) / "results.md", report(
-            saved["fits"], saved["sizes"], saved["settings"], saved["figures"]))
+        _write_text(Path(args.out) / "results.md", keep_offline(report(
+            saved["fits"], saved["sizes"], saved["settings"], saved["figures"]), args))
         return 0
     args.sizes = args.sizes or ([1500, 3000] if args.quick else [1500, 3000, 6000, 9000, 12000])
     args.trials = args.trials or (2 if args.quick else 10)
@@ -403,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"{platform.python_version()}, numpy {np.__version__}"}
     _write_text(out / "results.json", json.dumps(
         {"settings": extra, "sizes": args.sizes, "figures": figs, "fits": rows}, indent=1))
-    _write_text(out / "results.md", report(rows, args.sizes, extra, figs))
+    _write_text(out / "results.md", keep_offline(report(rows, args.sizes, extra, figs), args))
     log(f"wrote {out / 'results.md'} ({total:.0f} s)")
     return 0
 
