@@ -346,6 +346,7 @@ OFFLINE_END = "<!-- end offline-evaluation -->"
 
 def offline_trial(models: dict, nT: int, trial: int, args) -> list[dict]:
     """One data set of the offline validation: three policies, every estimator, the truth."""
+    from fabdsl import offline
     from fabdsl.offline import ESTIMATORS
 
     single = models["single"]
@@ -365,6 +366,8 @@ def offline_trial(models: dict, nT: int, trial: int, args) -> list[dict]:
             fits[method] = fd.fit(single, train, criterion=method,
                                   max_states=args.max_states, seed=trial)
         fits[method].seconds = time.perf_counter() - t0
+    # the model-based interval's refits of the behaviour (FIC) model, shared by the policies
+    refits = offline.bootstrap_refits(fits["fic"], logs, args.offline_model_boot, seed=trial)
     rows = []
     for method, res in fits.items():
         truth = fd.evaluate(res, single, TRUTH, n_agents=args.offline_truth_agents,
@@ -373,12 +376,13 @@ def offline_trial(models: dict, nT: int, trial: int, args) -> list[dict]:
         with __import__("warnings").catch_warnings():
             __import__("warnings").simplefilter("ignore")
             ev = fd.evaluate_offline(res, logs, behaviour=fits["fic"], seed=trial,
-                                     n_boot=args.offline_boot,
-                                     n_rollouts=args.offline_rollouts)
+                                     n_boot=args.offline_boot, n_episodes=2000,
+                                     n_rollouts=args.offline_rollouts, model_boot=refits)
         est = {name: {"value": e.value, "lo": e.interval[0], "hi": e.interval[1],
                       "ess_min": e.ess_min} for name, e in ev.estimates.items()}
         assert set(est) == set(ESTIMATORS)
         rows.append({"nT": nT, "n": n, "trial": trial, "method": method, "K": res.n_states,
+                     "seed": trial,
                      "behaviour_K": fits["fic"].n_states, "true_value": truth.mean,
                      "true_stderr": truth.stderr, "truth_agents": truth.n_agents,
                      "fit_seconds": res.seconds, "offline_seconds": time.perf_counter() - t0,
@@ -443,8 +447,11 @@ def offline_section(rows: list[dict], settings: dict) -> list[str]:
         f"(`models/paper_synthetic.py`; wFIC and FIC from K = 8, BIC over K 1..8), not the "
         f"mixture model of Tables 1-3 (30-47 s per fit). Each is judged by "
         f"`fd.evaluate_offline` with the FIC fit of the same logs as the behaviour model "
-        f"(bootstrap {settings['offline_boot']} replicates, {settings['offline_rollouts']} "
-        f"rollouts per step for Q̂, seed t), and its true value is `fd.evaluate` over the same "
+        f"(bootstrap {settings['offline_boot']} replicates over sequences, "
+        f"{settings['offline_rollouts']} rollouts per step for Q̂; the model-based interval "
+        f"from {settings['offline_model_boot']} ML refits of the behaviour model at its K on "
+        f"resampled sequences, 2000 simulated episodes each; seed t), and its true value "
+        f"is `fd.evaluate` over the same "
         f"horizon (T = {T}) and start distribution with {settings['offline_truth_agents']} "
         f"agents (standard error about "
         f"{np.mean([r['true_stderr'] for r in rows]):.3f}). Bias and RMSE are of the estimate "
@@ -522,6 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offline-trials", type=int, default=20, metavar="N")
     p.add_argument("--offline-boot", type=int, default=500, metavar="B")
     p.add_argument("--offline-rollouts", type=int, default=8, metavar="M")
+    p.add_argument("--offline-model-boot", type=int, default=50, metavar="B",
+                   help="refits of the behaviour model for the model-based interval")
     p.add_argument("--offline-truth-agents", type=int, default=5000, metavar="N")
     p.add_argument("--offline-jsonl", default=str(ROOT / "docs" / "offline_validation.jsonl"),
                    metavar="JSONL", help="the offline rows, appended as they are done")
@@ -532,6 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def offline_settings(args) -> dict:
     return {"offline_boot": args.offline_boot, "offline_rollouts": args.offline_rollouts,
+            "offline_model_boot": args.offline_model_boot,
             "offline_truth_agents": args.offline_truth_agents}
 
 

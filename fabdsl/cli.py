@@ -138,18 +138,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--record-rewards", action="store_true",
                    help="also write the rewards of the true states as 'rewards'")
+    p.add_argument("--no-propensities", dest="propensities", action="store_false",
+                   help="do not write 'propensities', the logger's probability or density "
+                        "of each action (written by default, for fabdsl evaluate --data)")
     p.add_argument("-o", "--out", required=True, metavar="DATA", help="output .npz")
     p.set_defaults(run=run_simulate)
 
     p = sub.add_parser("evaluate",
-                       help="run belief-driven agents of a fitted model in the true environment")
+                       help="value of a fitted model's belief-driven agent: in the true "
+                            "environment (--env, --params) or from logs alone (--data)")
     p.add_argument("result", metavar="RESULT", help="result file (.json) of fabdsl fit")
-    p.add_argument("--env", required=True, metavar="ENV_MODEL",
+    p.add_argument("--env", metavar="ENV_MODEL",
                    help="model file of the true environment (with a reward expression)")
-    p.add_argument("--params", required=True, metavar="JSON",
+    p.add_argument("--params", metavar="JSON",
                    help="the environment's true parameters: a truth or result file")
     p.add_argument("--model", metavar="MODEL",
-                   help="model file RESULT was fitted with (default: ENV_MODEL)")
+                   help="model file RESULT was fitted with (default: ENV_MODEL; required "
+                        "with --data)")
+    p.add_argument("--data", metavar="LOGS", nargs="+",
+                   help="off-policy evaluation from logged trajectories (.npz or a table; "
+                        "'propensities' used when present): docs/offline-evaluation.md")
+    p.add_argument("--behaviour", metavar="JSON",
+                   help="with --data: result file of a fit of the logs that describes the "
+                        "behaviour (a FIC or ML fit), fitted with --model; default RESULT")
+    p.add_argument("--estimator", metavar="NAME",
+                   help="with --data: the estimator printed first and written as 'value' "
+                        "(default dr with propensities, else mm_dr)")
+    p.add_argument("--boot", type=int, default=1000, metavar="B",
+                   help="with --data: bootstrap replicates (default 1000)")
     p.add_argument("--agents", type=int, default=100, metavar="N", help="agents (default 100)")
     p.add_argument("--steps", type=int, default=100, metavar="T",
                    help="steps per agent (default 100)")
@@ -264,6 +280,11 @@ def _baseline_options(args) -> dict:
 def run_evaluate(args) -> int:
     from . import agent, api
 
+    if args.data:
+        return run_evaluate_offline(args)
+    if not args.env or not args.params:
+        raise FabdslError("evaluate needs the true environment (--env ENV_MODEL --params "
+                          "JSON) or logs to judge the agent from (--data LOGS --model MODEL)")
     for flag, value in (("--agents", args.agents), ("--steps", args.steps)):
         if value < 1:
             raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
@@ -292,6 +313,47 @@ def run_evaluate(args) -> int:
     return 0
 
 
+def run_evaluate_offline(args) -> int:
+    from . import api, persist
+    from .offline import ESTIMATORS, evaluate_offline
+
+    if args.env or args.params:
+        raise FabdslError("evaluate: give either --data (judge from logs) or --env and "
+                          "--params (run in the true environment), not both")
+    if not args.model:
+        raise FabdslError("evaluate --data needs --model MODEL: the model file RESULT was "
+                          "fitted with")
+    if args.estimator is not None and args.estimator not in ESTIMATORS:
+        raise FabdslError(f"--estimator {args.estimator}: choose from {', '.join(ESTIMATORS)}")
+    for flag, value in (("--agents", args.agents), ("--boot", args.boot)):
+        if value < 1:
+            raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
+    inputs = [("result file", args.result), ("model file", args.model),
+              ("behaviour file", args.behaviour)] + [("data file", d) for d in args.data]
+    if args.json:
+        check_target(args.json, "evaluation file", inputs)
+    model = api.load_model(args.model)
+    result = persist.load_result(args.result, model)
+    behaviour = persist.load_result(args.behaviour, model) if args.behaviour else None
+    data = args.data[0] if len(args.data) == 1 else list(args.data)
+    ev = evaluate_offline(result, data, behaviour=behaviour, n_boot=args.boot,
+                          seed=args.seed)
+    if args.estimator is not None:
+        if args.estimator not in ev.estimates:
+            raise FabdslError(f"--estimator {args.estimator} needs the logger's "
+                              f"propensities, which the logs do not record")
+        ev.default = args.estimator
+    print(ev.summary())
+    if args.json:
+        out = ev.to_dict()
+        out["value"] = ev.value
+        text = json.dumps(out, indent=1)
+        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file",
+                     inputs=inputs)
+        print(f"evaluation written to {args.json}")
+    return 0
+
+
 def run_simulate(args) -> int:
     import numpy as np
 
@@ -301,7 +363,8 @@ def run_simulate(args) -> int:
     check_target(args.out, "data file", inputs)
     model = api.load_model(args.model)
     arrays = api.simulate(model, args.params, n=args.n, T=args.T, seed=args.seed,
-                          record_rewards=args.record_rewards)
+                          record_rewards=args.record_rewards,
+                          record_propensities=args.propensities and model.policy is not None)
     arrays["seed"] = np.array(args.seed)
     buf = io.BytesIO()
     np.savez(buf, **arrays)

@@ -37,7 +37,8 @@ import numpy as np
 from .errors import DataError, FabdslError, FabdslWarning
 from .io.atomic import write_atomic
 
-__all__ = ["Estimate", "OfflineEvaluation", "evaluate_offline", "ESTIMATORS", "DEFAULT"]
+__all__ = ["Estimate", "OfflineEvaluation", "evaluate_offline", "bootstrap_refits",
+           "ESTIMATORS", "DEFAULT"]
 
 # name -> (label, needs recorded propensities, valid)
 ESTIMATORS = {
@@ -289,9 +290,14 @@ class LogTerms:
     unmatched_rewards: int
 
 
-def _log_terms(decoder, target_forecast, dataset) -> LogTerms:
+def log_terms(result, behaviour, dataset):
+    """(the target's `ActionForecast`, `LogTerms`) of validated logs: the target's action
+    log-probabilities from its agent's filter, the rest from the behaviour model."""
     from .engine.fabps import Engine, FitOptions
+    from .inference import Decoder
 
+    target_forecast = Decoder(result).predict_action(dataset)
+    decoder = Decoder(behaviour)
     model = decoder.model
     bound = model.bind(dataset)
     try:
@@ -321,9 +327,42 @@ def _log_terms(decoder, target_forecast, dataset) -> LogTerms:
         none = ~np.any(match & known, axis=2) & mask
         reward[none] = 0.0
         unmatched = int(none.sum())
-    log_target = np.where(mask, target_forecast.log_density(dataset.actions), 0.0)
-    return LogTerms(env, logs[ip], reward, expected, log_target, log_p0, np.asarray(A, float),
-                    index, unmatched)
+    with np.errstate(divide="ignore"):  # -inf past a length, masked out
+        log_target = np.where(mask, target_forecast.log_density(dataset.actions), 0.0)
+    return target_forecast, LogTerms(env, logs[ip], reward, expected, log_target, log_p0,
+                                     np.asarray(A, float), index, unmatched)
+
+
+@dataclass
+class MarginalWeights:
+    """Model-marginal weights w_{i,t} = p_e(x_{1:t}) / p_b(x_{1:t}) and what came with them."""
+
+    weights: np.ndarray  # (n, T); 0 where the prefix is impossible under the behaviour model
+    log_pe: np.ndarray  # (n, T) log p_e(x_{1:t}), Π π_e included
+    log_pb: np.ndarray  # (n, T) log p_b(x_{1:t})
+    state_filter: np.ndarray  # (n, T, K) p(s_t | x_{1:t-1}, o_t) under the target
+    impossible: np.ndarray  # (n, T) bool
+
+
+def marginal_weights(terms: LogTerms, lengths: np.ndarray) -> MarginalWeights:
+    """Both prefix likelihoods by the forward algorithm (spec §5b).
+
+    p_b folds in, at each step, the observation, the behaviour model's state policy and the
+    logged reward; p_e the observation and the reward only (under the target an action is
+    chosen from the history, so it says nothing about the state), times Π_u π_e(a_u | h_u).
+    """
+    mask = np.arange(terms.env.shape[1])[None, :] < lengths[:, None]
+    norm_b, _ = forward_stages([terms.env, terms.policy, terms.reward], terms.log_p0,
+                               terms.A, terms.index, lengths)
+    norm_e, before_e = forward_stages([terms.env, terms.reward], terms.log_p0, terms.A,
+                                      terms.index, lengths)
+    log_pb = np.cumsum(norm_b.sum(axis=0), axis=1)
+    log_pe = np.cumsum(norm_e.sum(axis=0) + terms.log_target, axis=1)
+    with np.errstate(invalid="ignore"):
+        w = np.exp(log_pe - log_pb)
+    impossible = ~np.isfinite(w) & mask
+    return MarginalWeights(np.where(np.isfinite(w), w, 0.0), log_pe, log_pb, before_e[1],
+                           impossible)
 
 
 def _reward_table(model, values, dataset) -> np.ndarray:
@@ -410,11 +449,53 @@ def rollout_q_v(result, behaviour, dataset, state_filter: np.ndarray, agent_beli
     return out[0], out[1]
 
 
+def bootstrap_refits(behaviour, data, n_refits: int, seed: int = 0,
+                     max_iter: int = 100) -> list:
+    """Refits of the behaviour model on sequences resampled with replacement.
+
+    Each replicate draws n sequences from the logs and refits `behaviour`'s model by
+    maximum likelihood at its K (``criterion="ml"``, one start, no moves, `max_iter`
+    iterations at most): the model-based estimate's bootstrap interval. The number of
+    states is held at the fitted K, so the uncertainty of selecting K is not included.
+
+    Parameters
+    ----------
+    behaviour
+        The fitted behaviour model (a `FitResult`).
+    data
+        The logs, as for `evaluate_offline`.
+    n_refits
+        Replicates (each one fit: the cost of this interval).
+    seed
+        Seed of the resampling and of every refit.
+
+    Returns
+    -------
+    list of FitResult
+    """
+    from .api import fit, load_data
+
+    if not isinstance(n_refits, (int, np.integer)) or isinstance(n_refits, bool) \
+            or n_refits < 1:
+        raise FabdslError(f"bootstrap_refits: n_refits must be an integer of at least 1, "
+                          f"got {n_refits!r}")
+    dataset = load_data(data, behaviour.model)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 15]))
+    out = []
+    for b in range(int(n_refits)):  # a loop over replicates: each is a whole fit
+        idx = rng.integers(0, dataset.n_sequences, size=dataset.n_sequences)
+        part = dataset.sequences(idx, f"bootstrap replicate {b}")
+        out.append(fit(behaviour.model, part, criterion="ml", max_states=behaviour.n_states,
+                       restarts=1, moves=False, seed=int(rng.integers(2**31)),
+                       max_iter=max_iter, tol=1e-6))
+    return out
+
+
 # ---- the entry point ------------------------------------------------------------------------
 
 def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: int = 1000,
                      n_episodes: int = 4000, n_rollouts: int = 16, seed: int = 0,
-                     ess_fraction: float = ESS_FRACTION) -> OfflineEvaluation:
+                     ess_fraction: float = ESS_FRACTION, model_boot=0) -> OfflineEvaluation:
     """Estimate, from logged trajectories, the discounted value of `result`'s deployed agent.
 
     Parameters
@@ -443,6 +524,12 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
     ess_fraction
         Warn when the effective sample size at a step falls below this share of the
         sequences running there.
+    model_boot
+        The model-based estimate's interval: 0 (default) gives its Monte-Carlo interval
+        only, which ignores the fitted model's estimation error; an integer B refits the
+        behaviour model on B bootstrap resamples of the sequences (`bootstrap_refits`, B
+        fits: the cost) and simulates the agent in each; or a list of such refits, made once
+        and shared by several targets.
 
     Returns
     -------
@@ -452,7 +539,6 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
     """
     from .agent import check_compatible
     from .api import load_data
-    from .inference import Decoder
     from .result import FitResult
 
     if not isinstance(result, FitResult):
@@ -493,31 +579,15 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
                             f"logger's propensities, but key 'propensities' is missing")
         wanted = [e for e in wanted if not ESTIMATORS[e][1]]
 
-    rng = np.random.default_rng(seed)
     seeds = np.random.SeedSequence(int(seed)).spawn(3)
     boot_rng, sim_rng, roll_rng = (np.random.default_rng(s) for s in seeds)
-    del rng
-    target = Decoder(result).predict_action(dataset)
-    decoder = Decoder(behaviour)
-    terms = _log_terms(decoder, target, dataset)
+    target, terms = log_terms(result, behaviour, dataset)
     mask = dataset.mask
     n, T = mask.shape
     beta = float(result.model.discount)
     lengths = np.asarray(dataset.lengths)
-
-    # p_b: observation, behaviour policy, reward; p_e: observation and reward (the target's
-    # actions carry no information about the state), times Π π_e(a_u | h_u)
-    norm_b, _ = forward_stages([terms.env, terms.policy, terms.reward], terms.log_p0,
-                               terms.A, terms.index, lengths)
-    norm_e, before_e = forward_stages([terms.env, terms.reward], terms.log_p0, terms.A,
-                                      terms.index, lengths)
-    log_pb = np.cumsum(norm_b.sum(axis=0), axis=1)
-    log_pe = np.cumsum(norm_e.sum(axis=0) + terms.log_target, axis=1)
-    with np.errstate(invalid="ignore"):
-        w = np.exp(log_pe - log_pb)
-    impossible = ~np.isfinite(w) & mask
-    w = np.where(np.isfinite(w), w, 0.0)
-    state_filter = before_e[1]  # p(s_t | x_{1:t-1}, o_t) under the target: before r_t
+    mm = marginal_weights(terms, lengths)
+    w, state_filter = mm.weights, mm.state_filter
 
     if dataset.rewards is not None:
         r, reward_source = dataset.rewards, "logged"
@@ -559,8 +629,8 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
     if terms.unmatched_rewards:
         mm_notes.append(f"{terms.unmatched_rewards} logged rewards match no fitted state; "
                         f"their reward term was left out of both prefix likelihoods")
-    if impossible.any():
-        mm_notes.append(f"{int(impossible.sum())} steps are impossible under the behaviour "
+    if mm.impossible.any():
+        mm_notes.append(f"{int(mm.impossible.sum())} steps are impossible under the behaviour "
                         f"model; their weights were set to 0")
     rho = None
     if has_props:
@@ -585,14 +655,36 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
     if "model_based" in wanted:
         g = model_based_returns(result, behaviour, lengths, n_episodes, sim_rng)
         se = float(g.std(ddof=1) / math.sqrt(len(g))) if len(g) > 1 else math.nan
+        refits = model_boot
+        if isinstance(model_boot, (int, np.integer)) and not isinstance(model_boot, bool) \
+                and model_boot > 0:
+            refits = bootstrap_refits(behaviour, dataset, int(model_boot), seed)
+        if isinstance(refits, (list, tuple)) and refits:
+            # each replicate: the agent in a refit POMDP; their spread is the estimation
+            # error of the model plus the simulation's noise of one replicate
+            reps = np.array([model_based_returns(result, refit, lengths, n_episodes,
+                                                 sim_rng).mean() for refit in refits])
+            sd = float(reps.std(ddof=1)) if len(reps) > 1 else math.nan
+            interval = (float(g.mean() - 1.96 * sd), float(g.mean() + 1.96 * sd))
+            method = (f"normal bootstrap: estimate ± 1.96 sd of {len(reps)} replicates, each "
+                      f"a maximum-likelihood refit of the behaviour model at K = "
+                      f"{behaviour.n_states} on resampled sequences ({n_episodes} episodes "
+                      f"each); K's selection is held fixed")
+            notes = []
+        elif isinstance(model_boot, (int, np.integer)) and not isinstance(model_boot, bool) \
+                and model_boot == 0:
+            interval = (float(g.mean() - 1.96 * se), float(g.mean() + 1.96 * se))
+            method = (f"Monte-Carlo only: mean ± 1.96 standard errors over {n_episodes} "
+                      f"simulated episodes; it ignores the fitted model's estimation error "
+                      f"(model_boot=B refits per bootstrap replicate)")
+            notes = ["the interval covers only the simulation's noise, not the error of the "
+                     "fitted model (model_boot=B, --model-boot B, adds it)"]
+        else:
+            raise FabdslError(f"evaluate_offline: model_boot must be an integer of at least "
+                              f"0 or a non-empty list of refits, got {model_boot!r}")
         estimates["model_based"] = Estimate(
-            "model_based", ESTIMATORS["model_based"][0], float(g.mean()),
-            (float(g.mean() - 1.96 * se), float(g.mean() + 1.96 * se)),
-            f"Monte-Carlo only: mean ± 1.96 standard errors over {n_episodes} simulated "
-            f"episodes; it ignores the fitted model's estimation error (no refit per "
-            f"bootstrap replicate)", None,
-            ["the interval covers only the simulation's noise, not the error of the fitted "
-             "model"])
+            "model_based", ESTIMATORS["model_based"][0], float(g.mean()), interval, method,
+            None, notes)
     dr_wanted = [e for e in ("dr", "mm_dr") if e in wanted]
     if dr_wanted:
         q, v = rollout_q_v(result, behaviour, dataset, state_filter, target.belief,
@@ -623,4 +715,6 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
         f"{behaviour.model.name!r} (K = {behaviour.n_states}, {behaviour.criterion})"
         + (" (the result itself)" if behaviour is result else ""),
         {"n_boot": n_boot, "n_episodes": n_episodes, "n_rollouts": n_rollouts,
-         "ess_fraction": ess_fraction})
+         "ess_fraction": ess_fraction,
+         "model_boot": model_boot if isinstance(model_boot, (int, np.integer))
+         else len(model_boot)})

@@ -329,7 +329,8 @@ def _propensities(arrays, act_var, shape, mask, source) -> np.ndarray | None:
         bad = bad & mask
         if bad.any():
             i, t = np.argwhere(bad)[0]
-            raise DataError(f"{source}: {key} {why}: {props[i, t]!r} at {place(source, i, t)}")
+            raise DataError(f"{source}: {key} {why}: {float(props[i, t])} at "
+                            f"{place(source, i, t)}")
     return np.where(mask, props, 1.0)
 
 
