@@ -166,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default dr with propensities, else mm_dr)")
     p.add_argument("--boot", type=int, default=1000, metavar="B",
                    help="with --data: bootstrap replicates (default 1000)")
+    p.add_argument("--model-boot", type=int, default=50, metavar="B",
+                   help="with --data: refits of the behaviour model for the model-based "
+                        "interval (default 50; 0: its Monte-Carlo interval only)")
     p.add_argument("--agents", type=int, default=100, metavar="N", help="agents (default 100)")
     p.add_argument("--steps", type=int, default=100, metavar="T",
                    help="steps per agent (default 100)")
@@ -328,6 +331,8 @@ def run_evaluate_offline(args) -> int:
     for flag, value in (("--agents", args.agents), ("--boot", args.boot)):
         if value < 1:
             raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
+    if args.model_boot < 0:
+        raise FabdslError(f"--model-boot {args.model_boot}: expected an integer of at least 0")
     inputs = [("result file", args.result), ("model file", args.model),
               ("behaviour file", args.behaviour)] + [("data file", d) for d in args.data]
     if args.json:
@@ -337,7 +342,7 @@ def run_evaluate_offline(args) -> int:
     behaviour = persist.load_result(args.behaviour, model) if args.behaviour else None
     data = args.data[0] if len(args.data) == 1 else list(args.data)
     ev = evaluate_offline(result, data, behaviour=behaviour, n_boot=args.boot,
-                          seed=args.seed)
+                          seed=args.seed, model_boot=args.model_boot)
     if args.estimator is not None:
         if args.estimator not in ev.estimates:
             raise FabdslError(f"--estimator {args.estimator} needs the logger's "
