@@ -162,8 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --data: result file of a fit of the logs that describes the "
                         "behaviour (a FIC or ML fit), fitted with --model; default RESULT")
     p.add_argument("--estimator", metavar="NAME",
-                   help="with --data: the estimator printed first and written as 'value' "
-                        "(default dr with propensities, else mm_dr)")
+                   help="with --data: the estimator marked '*' and written as 'value' "
+                        "(default model_based)")
     p.add_argument("--boot", type=int, default=1000, metavar="B",
                    help="with --data: bootstrap replicates (default 1000)")
     p.add_argument("--model-boot", type=int, default=50, metavar="B",

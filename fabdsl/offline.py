@@ -52,10 +52,12 @@ ESTIMATORS = {
     "history_wpdis": ("NEGATIVE CONTROL: WPDIS with confounded history propensities",
                       False, False),
 }
-# The default of `fabdsl evaluate --data` (docs/offline-evaluation.md gives the table it
-# was chosen from): with recorded propensities `DEFAULT`, else `DEFAULT_NO_PROPENSITIES`.
-DEFAULT = "dr"
-DEFAULT_NO_PROPENSITIES = "mm_dr"
+# The default of `fabdsl evaluate --data`, chosen from the validation table
+# (docs/offline-evaluation.md): the model-based estimate with its refit interval was the one
+# that covered in at least 90 % of the data sets with an informative width. It rests on the
+# fitted model, so it is checked against the doubly robust interval, which does not.
+DEFAULT = "model_based"
+FALLBACK = ("dr", "mm_dr")  # the default when the model-based estimate was not asked for
 ESS_FRACTION = 0.05  # warn when the ESS at a step falls below this share of the sequences
 REWARD_TOL = 1e-6  # a logged reward matches a state when |r - r(s, a)| <= tol (1 + |r|)
 
@@ -264,8 +266,11 @@ class OfflineEvaluation:
             lines.append(f" {mark}{name:<14} {e.value:9.4f}  [{e.interval[0]:.4f}, "
                          f"{e.interval[1]:.4f}]{ess}  {e.label}")
             lines += [f"     warning: {w}" for w in e.warnings]
-        lines.append(f"  (* the default estimator; intervals: 95 %, "
-                     f"{self.settings['n_boot']} bootstrap replicates over sequences)")
+        boot = self.settings["model_boot"]
+        model = (f"the model-based one from {boot} refits of the behaviour model" if boot
+                 else "the model-based one Monte-Carlo only")
+        lines.append(f"  (* the default estimator; 95 % intervals: "
+                     f"{self.settings['n_boot']} bootstrap replicates over sequences, {model})")
         return "\n".join(lines)
 
     def save(self, path: str | Path) -> None:
@@ -495,7 +500,7 @@ def bootstrap_refits(behaviour, data, n_refits: int, seed: int = 0,
 
 def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: int = 1000,
                      n_episodes: int = 4000, n_rollouts: int = 16, seed: int = 0,
-                     ess_fraction: float = ESS_FRACTION, model_boot=0) -> OfflineEvaluation:
+                     ess_fraction: float = ESS_FRACTION, model_boot=50) -> OfflineEvaluation:
     """Estimate, from logged trajectories, the discounted value of `result`'s deployed agent.
 
     Parameters
@@ -525,17 +530,18 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
         Warn when the effective sample size at a step falls below this share of the
         sequences running there.
     model_boot
-        The model-based estimate's interval: 0 (default) gives its Monte-Carlo interval
-        only, which ignores the fitted model's estimation error; an integer B refits the
-        behaviour model on B bootstrap resamples of the sequences (`bootstrap_refits`, B
-        fits: the cost) and simulates the agent in each; or a list of such refits, made once
-        and shared by several targets.
+        The model-based estimate's interval: an integer B (default 50) refits the behaviour
+        model on B bootstrap resamples of the sequences (`bootstrap_refits`, B fits: the
+        cost) and simulates the agent in each; a list of such refits, made once and shared
+        by several targets; or 0 for its Monte-Carlo interval only, which ignores the
+        fitted model's estimation error.
 
     Returns
     -------
     OfflineEvaluation
         Per estimator: value, 95 % interval, ESS per step, warnings; `default` names the
-        estimator `fabdsl evaluate --data` reports first.
+        estimator `fabdsl evaluate --data` marks (`DEFAULT`, the model-based estimate, or
+        the doubly robust one when it was not asked for).
     """
     from .agent import check_compatible
     from .api import load_data
@@ -702,9 +708,16 @@ def evaluate_offline(result, data, *, behaviour=None, estimators=None, n_boot: i
 
     order = [e for e in ESTIMATORS if e in estimates]
     estimates = {e: estimates[e] for e in order}
-    default = DEFAULT if DEFAULT in estimates else DEFAULT_NO_PROPENSITIES
-    if default not in estimates:
-        default = order[0]
+    default = next((e for e in (DEFAULT, *FALLBACK) if e in estimates), order[0])
+    if "model_based" in estimates and "dr" in estimates:
+        mb, (lo, hi) = estimates["model_based"].value, estimates["dr"].interval
+        if not lo <= mb <= hi:
+            # DR with the logger's propensities is unbiased whatever the model: a model-based
+            # value outside its interval points at a wrong fitted POMDP
+            estimates["model_based"].warnings.append(
+                f"the model-based estimate {mb:.4f} lies outside the doubly robust interval "
+                f"[{lo:.4f}, {hi:.4f}], which does not rest on the fitted model: the "
+                f"fitted POMDP may be wrong")
     for e in estimates.values():
         for note in e.warnings:
             if "effective sample size" in note:

@@ -235,7 +235,7 @@ def test_every_valid_estimator_converges_to_the_exact_value():
             logs = fd.simulate(model, truth, n=n, T=TINY_T, seed=100 + seed,
                                record_rewards=True, record_propensities=True)
             ev = fd.evaluate_offline(target, logs, behaviour=behaviour, n_boot=20,
-                                     n_episodes=20 * n, n_rollouts=4, seed=seed)
+                                     n_episodes=20 * n, n_rollouts=4, seed=seed, model_boot=0)
             for e in valid:
                 errors[e].append(ev[e].value - value)
     for e in valid:
@@ -350,8 +350,9 @@ def test_recorded_estimators_need_propensities(paper_logs):
     plain = {k: v for k, v in logs.items() if k != "propensities"}
     with pytest.raises(DataError, match="need the logger's propensities"):
         fd.evaluate_offline(target, plain, estimators=["pdis"])
-    ev = fd.evaluate_offline(target, plain, n_boot=10, n_episodes=50, n_rollouts=2)
-    assert "pdis" not in ev.estimates and ev.default == offline.DEFAULT_NO_PROPENSITIES
+    ev = fd.evaluate_offline(target, plain, n_boot=10, n_episodes=50, n_rollouts=2,
+                             model_boot=2)
+    assert "pdis" not in ev.estimates and ev.default == offline.DEFAULT
 
 
 # ---- the confounding trap, and weights that must agree ---------------------------------------
@@ -371,7 +372,7 @@ def test_confounded_history_propensities_are_biased():
     # the weights of this logger degenerate: the warning names its threshold
     with pytest.warns(FabdslWarning, match=r"threshold 0.05 x n"):
         ev = fd.evaluate_offline(target, logs, behaviour=as_result(model, truth), n_boot=20,
-                                 n_episodes=2000, n_rollouts=2, seed=1)
+                                 n_episodes=2000, n_rollouts=2, seed=1, model_boot=0)
     assert ev["history_wpdis"].value - value > 0.3
     assert not ev["history_wpdis"].valid
     lo, hi = ev["history_wpdis"].interval
@@ -403,7 +404,7 @@ def test_model_based_interval_from_refits(paper_logs):
     refits = offline.bootstrap_refits(behaviour, logs, 4, seed=3)
     assert len(refits) == 4 and all(r.n_states == 3 for r in refits)
     mc = fd.evaluate_offline(target, logs, behaviour=behaviour, estimators=["model_based"],
-                             n_episodes=500, seed=2)
+                             n_episodes=500, seed=2, model_boot=0)
     boot = fd.evaluate_offline(target, logs, behaviour=behaviour, estimators=["model_based"],
                                n_episodes=500, seed=2, model_boot=refits)
     assert boot["model_based"].value == mc["model_based"].value  # the same simulation
@@ -438,7 +439,7 @@ def test_cli_simulate_records_propensities_and_evaluate_reads_them(tmp_path):
     res.save(res_path)
     out = tmp_path / "offline.json"
     assert main(["evaluate", str(res_path), "--data", str(logs), "--model", SYNTHETIC,
-                 "--boot", "50", "--json", str(out)]) == 0
+                 "--boot", "50", "--model-boot", "3", "--json", str(out)]) == 0
     written = json.loads(out.read_text())
     assert written["default_estimator"] == offline.DEFAULT
     assert written["value"] == written["estimates"][offline.DEFAULT]["estimate"]
@@ -454,3 +455,27 @@ def test_cli_evaluate_needs_one_mode(tmp_path, capsys):
     assert main(["evaluate", "r.json", "--data", "x.npz", "--env", SYNTHETIC,
                  "--params", str(TRUTH)]) != 0
     assert "not both" in capsys.readouterr().err
+
+
+def test_a_wrong_model_is_flagged_by_the_doubly_robust_interval():
+    """The model-based estimate rests on the fitted POMDP; with the transitions of the
+    other action (a wrong model) it leaves the interval of DR, which the logger's
+    propensities keep unbiased, and says so."""
+    model = fd.load_model(tiny_model())
+    truth = tiny_params(TINY_BEHAVIOUR)
+    wrong = tiny_params(TINY_BEHAVIOUR)
+    wrong["transition"] = {"by_action": True, "probs": TINY_TRANS[::-1]}
+    wrong["states"] = [dict(s, observation={"probs": o}) for s, o
+                       in zip(wrong["states"], TINY_OBS[::-1], strict=True)]
+    target = as_result(model, tiny_params(TINY_TARGET))
+    value = exact_value(target)
+    logs = fd.simulate(model, truth, n=4000, T=TINY_T, seed=3, record_rewards=True,
+                       record_propensities=True)
+    ev = fd.evaluate_offline(target, logs, behaviour=as_result(model, wrong), n_boot=200,
+                             n_episodes=20000, n_rollouts=2, seed=3, model_boot=0,
+                             estimators=["model_based", "dr"])
+    assert ev.default == "model_based"
+    lo, hi = ev["dr"].interval
+    assert lo <= value <= hi
+    assert not lo <= ev["model_based"].value <= hi
+    assert any("outside the doubly robust interval" in w for w in ev["model_based"].warnings)
