@@ -480,7 +480,24 @@ def offline_section(rows: list[dict], settings: dict) -> list[str]:
         lines.append(f"| {shown} | {st['bias']:+.3f} | {st['rmse']:.3f} | {st['width']:.3f} | "
                      f"{st['coverage']:.0%} |")
     secs = np.mean([r["offline_seconds"] for r in rows])
-    lines += ["", f"Mean seconds per `evaluate_offline` call (every estimator): {secs:.1f}.",
+    # the bar: an interval that covers in at least 90 % of the data sets, at every size
+    meets = [name for name, (_, _, valid) in ESTIMATORS.items() if valid and all(
+        offline_stats([r for r in rows if r["nT"] == nT], name)["coverage"] >= 0.9
+        for nT in sizes)]
+    widths = "; ".join(
+        f"`{name}`: " + ", ".join(
+            f"{offline_stats([r for r in rows if r['nT'] == nT], name)['coverage']:.0%} "
+            f"covered, width {offline_stats([r for r in rows if r['nT'] == nT], name)['width']:.3f}"
+            f" at n·T = {nT}" for nT in sizes) for name in meets)
+    lines += ["", f"Mean seconds per `evaluate_offline` call (every estimator, the refits "
+                  f"made once per data set): {secs:.1f}.", "",
+              "**The bar** (a valid estimator whose interval covers the true value in at "
+              "least 90 % of the data sets at every size): "
+              + (f"met by {widths}." if meets else "met by no estimator.")
+              + " The three policies of a data set share its logs (and FIC's and BIC's fits "
+                "are nearly the same model), so a size's cases are 20 data sets, not 60: a "
+                "coverage near 90 % has a standard error of about 7 points. "
+                "docs/offline-evaluation.md explains each row and the default.",
               OFFLINE_END]
     return lines
 
