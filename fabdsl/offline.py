@@ -6,7 +6,10 @@ the logs' horizon is V = E_e[Σ_{t≤T} β^{t-1} r_t]. The logs were produced by
 may have acted on the hidden state. The estimators:
 
 * ``model_based``: the agent simulated in the POMDP fitted to the logs (the behaviour model's
-  initial, transition, observation and reward), with a Monte-Carlo interval.
+  initial, transition, observation and reward); its interval from maximum-likelihood refits
+  of that model on resampled sequences (`bootstrap_refits`), or Monte-Carlo only. It is the
+  default (`DEFAULT`), chosen from the validation table of docs/offline-evaluation.md, and
+  is checked against the doubly robust interval, which does not rest on the model.
 * ``pdis``, ``wpdis``: per-decision importance sampling with the propensities the logger
   recorded; ρ_{i,t} = Π_{u≤t} π_e(a_u | h_u) / p_{i,u} is the exact density ratio of the
   prefix, hidden states included.
@@ -384,6 +387,7 @@ def _reward_table(model, values, dataset) -> np.ndarray:
 # ---- rollouts in the fitted POMDP (model-based value, and Q̂, V̂ of doubly robust) ---------
 
 def _environment(behaviour, n: int, rng):
+    """`n` copies of the fitted POMDP of `behaviour` (its own parameters, a FitResult)."""
     from .agent import Environment
 
     return Environment(behaviour, None, n, rng)
@@ -429,6 +433,8 @@ def rollout_q_v(result, behaviour, dataset, state_filter: np.ndarray, agent_beli
     for first in ("logged", "agent"):
         env = _environment(behaviour, N, np.random.default_rng(env_seed))
         agents = AgentBatch(result, None, N, rng)
+        # start the environment and the agents mid-episode, at the logged step: the
+        # attributes their own reset() would set, from the logged prefix instead
         env.state = _categorical(env.rng.random(N), state_filter[ii, tt][rep])
         env.observation = dataset.observations[ii, tt][rep]
         # the agent has seen the logged prefix: its belief is the filter there
