@@ -9,6 +9,7 @@
   every valid estimator's error shrinks as the logs grow.
 * Splitting a step's emission into stages never changes the forward algorithm's total
   (hypothesis), and the weighted estimators' pure functions hold their identities.
+* Without logged rewards, the model-expected reward keeps the estimators on the exact value.
 * Bad propensities (0, negative, > 1 for a discrete action, NaN, wrong shape) and a result
   whose model does not match the logs are refused with a clear error.
 """
@@ -479,3 +480,19 @@ def test_a_wrong_model_is_flagged_by_the_doubly_robust_interval():
     assert lo <= value <= hi
     assert not lo <= ev["model_based"].value <= hi
     assert any("outside the doubly robust interval" in w for w in ev["model_based"].warnings)
+
+
+def test_without_logged_rewards_the_model_expected_reward_is_used():
+    """No rewards in the logs: E_e[r(s_t, a_t) | x_{1:t}] from the policy-free filter (spec
+    §5b) keeps the estimators on the exact value, with the true behaviour model."""
+    model = fd.load_model(tiny_model())
+    truth = tiny_params(TINY_BEHAVIOUR)
+    target = as_result(model, tiny_params(TINY_TARGET))
+    value = exact_value(target)
+    logs = fd.simulate(model, truth, n=20000, T=TINY_T, seed=8, record_propensities=True)
+    ev = fd.evaluate_offline(target, logs, behaviour=as_result(model, truth), n_boot=20,
+                             n_episodes=2000, n_rollouts=2, seed=8, model_boot=0,
+                             estimators=["pdis", "dr", "mm_pdis", "mm_dr"])
+    assert ev.rewards.startswith("model-expected")
+    for name in ("pdis", "dr", "mm_pdis", "mm_dr"):
+        assert abs(ev[name].value - value) < 0.05, (name, ev[name].value, value)
