@@ -47,7 +47,7 @@ if str(ROOT) not in sys.path:  # runnable from a checkout without installing fab
     sys.path.insert(0, str(ROOT))
 
 import fabdsl as fd  # noqa: E402
-from fabdsl import plot  # noqa: E402
+from fabdsl import baselines, plot  # noqa: E402
 from fabdsl.io.atomic import write_atomic  # noqa: E402
 
 MODEL = ROOT / "models" / "paper_synthetic.py"
@@ -617,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
     mixture = fd.load_model(MIXTURE)
     models = {"single": fd.load_model(MODEL), "mixture": mixture,
               "mixture_j": mixture if args.j_max == 5 else
-              fd.baselines.with_max_components(mixture, args.j_max)}
+              baselines.with_max_components(mixture, args.j_max)}
     figs = figures(args, models, figdir, log)
     rows = run_trials(args, models, log)
     total = time.perf_counter() - started

@@ -11,7 +11,7 @@ import fabdsl as fd
 from fabdsl.cli import main
 
 pytest.importorskip("matplotlib")
-from fabdsl import plot  # noqa: E402
+from fabdsl import baselines, plot  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = ROOT / "models" / "paper_synthetic.py"
@@ -36,7 +36,7 @@ def normal_fit(sim):
 
 @pytest.fixture(scope="module")
 def mixture_fit(sim):
-    model = fd.baselines.with_max_components(fd.load_model(MIXTURE), 2)
+    model = baselines.with_max_components(fd.load_model(MIXTURE), 2)
     return fd.fit(model, sim, restarts=1, max_states=4)
 
 
