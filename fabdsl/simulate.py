@@ -25,22 +25,57 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     hidden = np.zeros((n, T), dtype=np.int64)
     # by data key: "observations", "actions" and each further stream's name
     draws = {f.variable.key: np.zeros((n, T, f.variable.space.width)) for f in fams}
+    inputs = _input_draws(compiled, n, T, rng)
     for t in range(T):
         hidden[:, t] = s
         for i, fam in enumerate(fams):
-            context = {"observation": draws["observations"][:, t]}
+            context = {"observation": draws["observations"][:, t],
+                       "inputs": {k: v[:, t] for k, v in inputs.items()}}
             draws[fam.variable.key][:, t] = fam.sample(
                 rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
             act = draws["actions"][:, t] if "actions" in draws else np.zeros((n, 1))
             s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))
     out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam) for fam in fams}
+    for var in getattr(compiled.declaration, "inputs", []):
+        out[var.key] = _squeeze(inputs[var.key], _Holder(var))
     out["states"] = states[hidden]
     draws = {"observation": draws["observations"], "action": draws.get("actions")}
     if draws["action"] is None:
         del draws["action"]
     if record_rewards and compiled.reward_kind == "expression":
         out["rewards"] = _rewards(compiled, values[hidden], draws)
+    return out
+
+
+class _Holder:
+    """What `_squeeze` reads of a family: its variable."""
+
+    def __init__(self, variable):
+        self.variable = variable
+
+
+def _input_draws(compiled, n: int, T: int, rng) -> dict[str, np.ndarray]:
+    """Each declared input, (n, T, width), drawn independently at every step from its
+    declared `draw` family (inputs are exogenous: they depend on no state)."""
+    from .errors import ModelError
+
+    out = {}
+    for var in getattr(compiled.declaration, "inputs", []):
+        fam = var.family
+        if fam is None:
+            raise ModelError(
+                f"{compiled.where}: simulating needs a distribution for the input {var.key!r}: "
+                f"declare it as model.input({var.key!r}, {var.space.describe()}, "
+                f"draw=fd.Normal(loc=0, scale=1)) (or any family with numeric parameters)"
+            )
+        size = n * T * (var.space.width if fam.elementwise else 1)
+        kwargs = {}
+        for name, value in fam.bindings.items():
+            value = np.asarray(value, dtype=float)
+            kwargs[name] = np.broadcast_to(value, (size,) + value.shape).copy()
+        draw = np.asarray(fam.sample(rng, **kwargs), dtype=float)
+        out[var.key] = draw.reshape(n, T, var.space.width)
     return out
 
 

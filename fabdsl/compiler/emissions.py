@@ -29,11 +29,16 @@ class ObservedRows:
         """The smallest scale the M-step may return, from the data's spread (all parts)."""
         return floor_of(spread)
 
+    @property
+    def values_x(self) -> np.ndarray:
+        """The rows' data values (`x` without any trailing input columns)."""
+        return self.x
+
     def column_sums(self) -> tuple[int, np.ndarray]:
-        return len(self.x), self.x.sum(axis=0)
+        return len(self.x), self.values_x.sum(axis=0)
 
     def column_spread(self, mean: np.ndarray) -> np.ndarray:
-        return ((self.x - mean) ** 2).sum(axis=0)
+        return ((self.values_x - mean) ** 2).sum(axis=0)
 
 
 class FamilyEmission(ObservedRows, Emission):
@@ -51,12 +56,17 @@ class FamilyEmission(ObservedRows, Emission):
         self.weighted = weighted
         self.observed = mask & ~np.isnan(x).any(axis=-1)
         self.column = x  # (n, T, width), for the fused E-step (no copy)
-        self.x = x[self.observed]
-        spread = np.nanstd(self.x, axis=0) if self.x.size else np.ones(x.shape[-1])
+        self.x = x[self.observed]  # with a family's inputs as trailing columns
+        values = self.values_x
+        spread = np.nanstd(values, axis=0) if values.size else np.ones(fam.width)
         self.floor = floor_of(spread)
         self._fixed_cache = (None, None)
         self._rows = np.flatnonzero(self.observed)  # flat (n * T) positions of self.x
         self._all = bool(self.observed.all())
+
+    @property
+    def values_x(self) -> np.ndarray:
+        return self.x[:, : self.fam.width]
 
     def n_free(self) -> int:
         return int(self.fam.count)

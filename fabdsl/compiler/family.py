@@ -25,8 +25,8 @@ import sympy as sp
 from sympy.core.function import AppliedUndef
 
 from ..errors import ModelError
-from ..language.constraints import Constraint, simplex
-from ..language.families import Family, Free
+from ..language.constraints import Constraint, real, simplex
+from ..language.families import Coefficient, Family, Free
 from ..language.model import Variable
 from ..reductions import column_sums
 from . import cache
@@ -45,12 +45,14 @@ class FreeParam:
     constraint: Constraint
     size: int | None
     symbols: tuple[sp.Symbol, ...]
+    coefficient: bool = False  # an `fd.coef` symbol inside a parameter expression
 
 
 class CompiledFamily:
     """A family bound to a data column, compiled once."""
 
-    def __init__(self, family: Family, variable: Variable, state: sp.Symbol, where: str):
+    def __init__(self, family: Family, variable: Variable, state: sp.Symbol, where: str,
+                 inputs: list[Variable] | tuple = ()):
         self.family = family
         self.variable = variable
         self.role = variable.role
@@ -64,17 +66,47 @@ class CompiledFamily:
         self.centre = sp.Symbol("c", real=True)  # a state's weighted data mean, in M-steps
         self.free: list[FreeParam] = []
         self.fixed: dict[str, object] = {}
+        # the declared inputs' symbols, by name; those the expression uses become the
+        # covariates, carried as the data rows' trailing columns (see `data_function`)
+        self.input_symbols = {sym: var for var in inputs for sym in var.symbols}
         args = {name: self._bind(name, constraint, space)
                 for name, constraint in family.parameters.items()}
         self.expr = self._log_density(args)
         self.param_symbols = [sym for p in self.free for sym in p.symbols]
+        self.covariates = [sym for sym in self.input_symbols if sym in self.expr.free_symbols]
+        self.covariate_columns = [(self.input_symbols[sym].key,
+                                   self.input_symbols[sym].symbols.index(sym))
+                                  for sym in self.covariates]
+        if self.covariates and space.dim is not None:
+            raise ModelError(
+                f"{where}: {family.name} on the vector space {space.describe()} uses the "
+                f"inputs {', '.join(map(str, self.covariates))}; a family with inputs needs a "
+                f"scalar space (fd.Real() or fd.Discrete(n)); declare one stream per entry"
+            )
         self._check_numeric(space)
-        self._logpdf = lambdify([self.x, self.s, *self.param_symbols], self.expr)
+        self._logpdf = self.data_function(self.expr)
         self.count = sum(
             (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free),
             sp.Integer(0),
         ) * self.width
         self.mstep = self._derive_mstep()
+
+    def data_function(self, expr):
+        """`expr` as a numpy function f(x, s, *params) of the data rows, the state value and
+        the free parameters' symbols.
+
+        With covariates the data rows carry them as trailing columns: x[..., :1] is the
+        value and x[..., 1 + j] the j-th covariate, so every row-wise piece of the M-steps
+        (sums over rows, shards, chunks) moves an input with its step unchanged."""
+        raw = lambdify([self.x, self.s, *self.covariates, *self.param_symbols], expr)
+        m = len(self.covariates)
+        if not m:
+            return raw
+
+        def fn(x, s, *params):
+            return raw(x[..., :1], s, *(x[..., 1 + j : 2 + j] for j in range(m)), *params)
+
+        return fn
 
     # ---- declaration checks ---------------------------------------------------------------
     def _check_declaration(self):
@@ -167,9 +199,14 @@ class CompiledFamily:
                 f"functions (sp.log, sp.exp, sp.loggamma, sp.besseli, ...)"
             )
         probe_x = np.arange(2.0) if space.discrete else np.array([0.25, 0.75])
-        args = [probe_x[:, None, None], np.array([1.0, 2.0])[None, :, None]]
+        probe = probe_x[:, None, None]
+        if self.covariates:  # the inputs ride along as trailing data columns
+            probe = np.concatenate([probe] + [np.full_like(probe, 0.5)] * len(self.covariates),
+                                   axis=-1)
+        args = [probe, np.array([1.0, 2.0])[None, :, None]]
         for p in self.free:
             start = {"positive": 1.0, "unit_interval": 0.5}.get(p.constraint.name, 0.5)
+            start = 0.1 if p.coefficient else start
             start = 1.0 / p.size if p.size is not None else start
             args += [np.full((1, 2, 1), start)] * len(p.symbols)
         pieces = [(f"the log-density of {family.name}, {expr},", expr)]
@@ -178,7 +215,7 @@ class CompiledFamily:
                    for sym, d in ((sym, sp.diff(expr, sym)) for sym in self.param_symbols)]
         for what, piece in pieces:
             try:
-                fn = lambdify([self.x, self.s, *self.param_symbols], piece)
+                fn = self.data_function(piece)
                 with np.errstate(all="ignore"):
                     broadcast(fn(*args), (2, 2, 1))
             except Exception as exc:  # a user family's expression: report, never crash
@@ -254,14 +291,34 @@ class CompiledFamily:
                 f"got {len(entries)}"
             )
         for entry in entries:
-            extra = entry.free_symbols - {self.s}
+            self._register_coefficients(name, entry)
+            extra = entry.free_symbols - {self.s} - set(self.input_symbols) - \
+                {sym for p in self.free if p.coefficient for sym in p.symbols}
             if extra:
+                inputs = ", ".join(map(str, self.input_symbols)) or "none declared"
                 raise ModelError(
-                    f"{self.where}: fixed parameter {name!r} of {self.family.name} may depend "
-                    f"only on the state value {self.s}, but uses {sorted(map(str, extra))}"
+                    f"{self.where}: parameter {name!r} of {self.family.name} = {binding} uses "
+                    f"{sorted(map(str, extra))}; a parameter expression may use the state "
+                    f"value {self.s}, declared inputs (model.input; {inputs}) and "
+                    f"coefficients declared with fd.coef"
                 )
         self.fixed[name] = (value, constraint)
         return value
+
+    def _register_coefficients(self, name, entry):
+        """Each `fd.coef` symbol in a parameter expression is a free real per state."""
+        known = {sym for p in self.free for sym in p.symbols}
+        for sym in sorted(entry.atoms(Coefficient), key=str):
+            if sym in known:
+                continue
+            if str(sym) in RESERVED_NAMES or re.fullmatch(r"S\d+", str(sym)):
+                raise ModelError(
+                    f"{self.where}: coefficient {sym} in parameter {name!r} of "
+                    f"{self.family.name} uses a name the compiler reserves (x, s, c, S0, ...); "
+                    f"rename it"
+                )
+            self.free.append(FreeParam(str(sym), real, None, (sym,), coefficient=True))
+            known.add(sym)
 
     def _log_density(self, args):
         names = [str(sym) for p in self.free for sym in p.symbols]
@@ -296,7 +353,8 @@ class CompiledFamily:
                 f"{self.where}: the log-density of {self.family.name}, {expr}, is complex "
                 f"(it contains I); a log-density is real"
             )
-        allowed = {self.x, self.s} | {sym for p in self.free for sym in p.symbols}
+        allowed = {self.x, self.s} | {sym for p in self.free for sym in p.symbols} | \
+            set(self.input_symbols)
         extra = expr.free_symbols - allowed
         if extra:
             names = sorted(map(str, extra))
@@ -326,6 +384,8 @@ class CompiledFamily:
         """Fixed parameters must satisfy their constraints at every state value."""
         for name, (value, constraint) in self.fixed.items():
             entries = value if isinstance(value, list) else [value]
+            if any(sp.sympify(e).free_symbols - {self.s} for e in entries):
+                continue  # of inputs and coefficients: a link such as fd.sigmoid keeps it
             arr = np.array(
                 [[float(sp.sympify(e).subs(self.s, v)) for e in entries] for v in values]
             )
@@ -342,6 +402,9 @@ class CompiledFamily:
         """Closed form on centred data, else on raw data, else numerical; cached."""
         if not self.free:
             return None
+        if self.covariates:  # statistics of the value alone cannot summarise the inputs
+            inputs = ", ".join(map(str, self.covariates))
+            return NumericalMStep(self, reason=f"the parameters depend on the inputs {inputs}")
         key = repr((sp.srepr(self.expr), [(p.name, p.constraint.name, p.size) for p in self.free]))
         solved = cache.load(key)
         if solved is None:
@@ -428,7 +491,8 @@ class CompiledFamily:
 
     def partial(self, name: str, x, weights, values, *args):
         """One part's contribution to a sum `solve` asks for; rows x (N, width)."""
-        if name == "moments":
+        if name == "moments":  # of the value columns, not the trailing covariates
+            x = x[:, : self.width]
             return column_sums(weights), weights.T @ x, weights.T @ (x**2)
         return self.mstep.partial(name, x, weights, values, *args)
 
@@ -444,7 +508,12 @@ class CompiledFamily:
         params = {}
         for p in self.free:
             name = p.constraint.name
-            if p.size is not None:
+            if p.coefficient or (p.size is not None and p.constraint is not simplex):
+                # a coefficient (or a real vector such as logits) starts at 0: the
+                # weighted GLM it belongs to is then fitted from the null model
+                shape = (len(total), self.width if p.size is None else p.size)
+                params[p.name] = np.zeros(shape)
+            elif p.size is not None:
                 params[p.name] = np.full((len(total), p.size), 1.0 / p.size)
             elif name == "positive":
                 params[p.name] = np.sqrt(np.maximum(var, floor**2))
@@ -475,10 +544,19 @@ class CompiledFamily:
             raise ModelError(f"{self.where}: {self.family.name} has no sampler; define sample()")
         n = len(values)
         kwargs = {}
+        args = [values]
+        if self._uses_inputs_or_coefficients:
+            inputs = (context or {}).get("inputs", {})
+            for key, j in self.covariate_columns:
+                if key not in inputs:
+                    raise ModelError(f"{self.where}: simulating needs the input {key!r}")
+                args.append(np.asarray(inputs[key], dtype=float).reshape(n, -1)[:, j])
+            args += [np.asarray(rows[p.name], dtype=float).reshape(n) for p in self.free
+                     if p.coefficient]
         for name in self.family.parameters:
             if name in self.fixed:
                 is_vector, fns = self._fixed_fns[name]
-                cols = [broadcast(fn(values), (n,)) for fn in fns]
+                cols = [broadcast(fn(*args), (n,)) for fn in fns]
                 kwargs[name] = np.stack(cols, axis=-1) if is_vector else cols[0]
             else:
                 kwargs[name] = np.asarray(rows[name], dtype=float)
@@ -492,11 +570,18 @@ class CompiledFamily:
     def _fixed_fns(self) -> dict:
         """Fixed parameters as functions of the state value: name -> (is_vector, fns)."""
         out = {}
+        symbols = [self.s]
+        if self._uses_inputs_or_coefficients:
+            symbols += self.covariates + [p.symbols[0] for p in self.free if p.coefficient]
         for name, (value, _) in self.fixed.items():
             entries = value if isinstance(value, list) else [value]
             out[name] = (isinstance(value, list),
-                         [lambdify([self.s], sp.sympify(e)) for e in entries])
+                         [lambdify(symbols, sp.sympify(e)) for e in entries])
         return out
+
+    @property
+    def _uses_inputs_or_coefficients(self) -> bool:
+        return bool(self.covariates) or any(p.coefficient for p in self.free)
 
     def describe_count(self) -> str:
         return str(sp.simplify(self.count))
@@ -524,6 +609,9 @@ class CompiledFamily:
         """This family's emission on data column `x` (n, T, width)."""
         from .emissions import FamilyEmission
 
+        if self.covariates:  # the inputs as trailing columns of the rows (`data_function`)
+            x = np.concatenate([x] + [_input_column(data, key, self.where)[..., j : j + 1]
+                                      for key, j in self.covariate_columns], axis=-1)
         return FamilyEmission(self, x, mask, weighted)
 
     # ---- parameters as JSON ------------------------------------------------------------
@@ -568,3 +656,15 @@ class CompiledFamily:
                 )
             params[p.name] = arr
         return params
+
+
+def _input_column(data, key: str, where: str) -> np.ndarray:
+    """The input `key` of a data set, (n, T, width)."""
+    inputs = getattr(data, "inputs", None) or {}
+    if key not in inputs:
+        from ..errors import DataError
+
+        source = getattr(data, "source", "data")
+        raise DataError(f"{source}: {where} uses the input {key!r}, which these data do not "
+                        f"hold (a key or table column {key!r})")
+    return inputs[key]

@@ -324,7 +324,8 @@ def compile_piece(family, variable, model: Model, where: str):
         return CompiledMultivariateNormal(family, variable, where)
     if isinstance(family, Multinomial):
         return CompiledMultinomial(family, variable, where)
-    return CompiledFamily(family, variable, model.state, where)
+    return CompiledFamily(family, variable, model.state, where,
+                          inputs=getattr(model, "inputs", ()))
 
 
 def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:

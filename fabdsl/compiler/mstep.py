@@ -161,7 +161,7 @@ class NumericalMStep:
         self.fam = fam
         self.reason = reason
         grads = [sp.diff(fam.expr, sym) for sym in fam.param_symbols]
-        self._grad_fn = lambdify([fam.x, fam.s, *fam.param_symbols], grads)
+        self._grad_fn = fam.data_function(grads)
 
     def _pack(self, params):
         return np.concatenate([

@@ -43,6 +43,8 @@ class Dataset:
         were mapped to (only for a table with strings in a discrete column)
     streams : name -> (n, T, width) float, NaN where missing: the observation streams
         after the first (`model.observation` called again), by their data keys
+    inputs : name -> (n, T, width) float, finite inside every sequence: the covariate
+        columns declared with `model.input`, by their data keys
     """
 
     observations: np.ndarray
@@ -54,6 +56,7 @@ class Dataset:
     features: np.ndarray | None = None
     categories: dict = dataclasses.field(default_factory=dict)
     streams: dict = dataclasses.field(default_factory=dict)
+    inputs: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_sequences(self) -> int:
@@ -85,7 +88,8 @@ class Dataset:
             self, observations=rows(self.observations), actions=rows(self.actions),
             lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
             features=rows(self.features), source=f"{self.source} ({label})",
-            streams={k: rows(v) for k, v in self.streams.items()})
+            streams={k: rows(v) for k, v in self.streams.items()},
+            inputs={k: rows(v) for k, v in self.inputs.items()})
 
 
 def concatenate(parts: list[Dataset], source: str) -> Dataset:
@@ -110,9 +114,13 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
     streams = {k: np.concatenate([np.pad(p.streams[k], [(0, 0), (0, T - p.max_length), (0, 0)],
                                          constant_values=np.nan) for p in parts])
                for k in parts[0].streams}
+    inputs = {k: np.concatenate([np.pad(p.inputs[k], [(0, 0), (0, T - p.max_length), (0, 0)])
+                                 for p in parts])
+              for k in parts[0].inputs}
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
-                   stack("states", 0), source, stack("features", 0.0), categories, streams)
+                   stack("states", 0), source, stack("features", 0.0), categories, streams,
+                   inputs)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -240,7 +248,8 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     act_var = decl.variables.get("action")
     if "observations" not in arrays:
         raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
-    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - {v.key for v in getattr(decl, "streams", [])})
+    declared_keys = {v.key for v in [*getattr(decl, "streams", []), *getattr(decl, "inputs", [])]}
+    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - declared_keys)
     if unknown:
         warnings.warn(f"{source}: ignoring unknown key(s) {', '.join(map(repr, unknown))}; the "
                       f"data contract reads {', '.join(KNOWN_KEYS)}", FabdslWarning, stacklevel=2)
@@ -293,8 +302,18 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         _check_domain(actions, mask, act_var, source, "actions")
     for var in getattr(decl, "streams", []):
         _check_domain(streams[var.key], mask, var, source, var.key)
+    inputs = {}
+    for var in getattr(decl, "inputs", []):
+        inputs[var.key] = np.where(
+            mask[..., None],
+            _finite_steps(arrays, var.key, var.space, (n, T), mask, source,
+                          f"the input {var.key!r} ({var.space.describe()})"), 0.0)
+        if var.space.discrete:
+            _check_categories(inputs[var.key], mask, var.space.n, source, var.key,
+                              allow_nan=False)
     obs = np.where(mask[..., None], obs, np.nan)
-    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams)
+    return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams,
+                   inputs=inputs)
 
 
 def _stream(arrays, var, shape, mask, source) -> np.ndarray:

@@ -9,6 +9,8 @@ families below use exactly the mechanism available to users: subclass `Family`, 
 
 from __future__ import annotations
 
+import keyword
+import re
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -24,6 +26,46 @@ class Free:
     """A parameter estimated per hidden state, under `constraint` (the family's default if None)."""
 
     constraint: Constraint | None = None
+
+
+class Coefficient(sp.Symbol):
+    """A free coefficient inside a parameter expression (``p=fd.sigmoid(b0 + b1*u)``):
+    a real number estimated per hidden state, like a parameter left `free()`."""
+
+
+def coef(names: str) -> Coefficient | tuple[Coefficient, ...]:
+    """Declare free coefficients for parameter expressions of inputs.
+
+    ``b0, b1 = fd.coef("b0 b1")`` gives two symbols; a family parameter bound to an
+    expression of them and of declared inputs (``fd.Bernoulli(p=fd.sigmoid(b0 + b1*u))``)
+    has each coefficient estimated per hidden state (one free parameter each in the
+    penalty), by a numerical weighted-ML M-step with the gradient sympy derives.
+
+    Parameters
+    ----------
+    names
+        Names separated by spaces or commas; one name gives one symbol, several a tuple.
+    """
+    if not isinstance(names, str):
+        raise ModelError(f"fd.coef takes names in a string, such as fd.coef('b0 b1'), got "
+                         f"{names!r}")
+    parts = [n for n in re.split(r"[\s,]+", names.strip()) if n]
+    bad = [n for n in parts if not n.isidentifier() or keyword.iskeyword(n)]
+    if not parts or bad:
+        raise ModelError(f"fd.coef({names!r}): each coefficient needs a Python identifier "
+                         f"as its name{'; not ' + ', '.join(map(repr, bad)) if bad else ''}")
+    symbols = tuple(Coefficient(n, real=True) for n in parts)
+    return symbols[0] if len(symbols) == 1 else symbols
+
+
+def sigmoid(z) -> sp.Expr:
+    """The logistic function 1 / (1 + exp(-z)), a link from a linear predictor to (0, 1)."""
+    return 1 / (1 + sp.exp(-sp.sympify(z)))
+
+
+def exp(z) -> sp.Expr:
+    """exp(z), a link from a linear predictor to the positive reals (sympy's exp)."""
+    return sp.exp(sp.sympify(z))
 
 
 def free(constraint: Constraint | None = None) -> Free:
@@ -205,5 +247,35 @@ class Categorical(Family):
 
     def sample(self, rng, probs):
         probs = np.atleast_2d(probs)
+        u = rng.random(probs.shape[0])
+        return (u[:, None] > np.cumsum(probs, axis=1)).sum(axis=1).clip(0, probs.shape[1] - 1)
+
+
+class CategoricalLogits(Family):
+    """Categorical distribution on `Discrete(n)` through logits against category 0:
+    P(x = c) = exp(eta_c) / sum_j exp(eta_j) with eta_0 = 0 and ``logits`` = (eta_1, ...,
+    eta_{n-1}). Bind the logits to expressions of inputs and `fd.coef` coefficients for a
+    multinomial-logit (GLM) emission or policy; left free it is a reparametrised
+    `Categorical` (n - 1 free values per state)."""
+
+    parameters = {"logits": real}
+    elementwise = False
+    support = "discrete"
+
+    def param_size(self, name, space):
+        return space.n - 1
+
+    def log_density(self, x, logits):
+        # log-sum-exp written with the largest term factored out cannot be expressed for
+        # symbolic logits; the plain form is exact and the M-step keeps logits moderate
+        eta = [sp.Integer(0), *logits]
+        chosen = sum(e * sp.Piecewise((1, sp.Eq(x, c)), (0, True)) for c, e in enumerate(eta))
+        return chosen - sp.log(sum(sp.exp(e) for e in eta))
+
+    def sample(self, rng, logits):
+        logits = np.atleast_2d(logits)
+        eta = np.concatenate([np.zeros((logits.shape[0], 1)), logits], axis=1)
+        eta = eta - eta.max(axis=1, keepdims=True)
+        probs = np.exp(eta) / np.exp(eta).sum(axis=1, keepdims=True)
         u = rng.random(probs.shape[0])
         return (u[:, None] > np.cumsum(probs, axis=1)).sum(axis=1).clip(0, probs.shape[1] - 1)

@@ -72,16 +72,33 @@ class Weights:
 class Variable:
     """A declared data column: its symbol(s), its space and the data-file key it is read from."""
 
-    role: str  # "action", "observation" or "features" (a further stream: "observation")
+    role: str  # "action", "observation", "features" or "input" (a further stream:
+    # "observation")
     key: str
     space: Real | Discrete
     symbols: tuple[sp.Symbol, ...]
-    family: Family | None = None
+    family: Family | None = None  # for an input: the distribution `simulate` draws it from
 
     @property
     def symbol(self):
         """The sympy symbol for a scalar column, a tuple of symbols for a vector."""
         return self.symbols[0] if self.space.dim is None else self.symbols
+
+
+def _check_draw(model: str, name: str, draw) -> None:
+    """An input's `draw` is a plain family whose parameters are all numbers."""
+    where = f"model {model!r}: model.input({name!r}, ..., draw=...)"
+    if not isinstance(draw, Family) or not draw.has_sampler():
+        raise ModelError(f"{where} takes a family with a sampler, such as "
+                         f"fd.Normal(loc=0, scale=1), got {draw!r}")
+    for key, value in draw.bindings.items():
+        entries = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+        try:
+            [float(v) for v in entries]
+        except (TypeError, ValueError):
+            raise ModelError(f"{where}: parameter {key!r} of {draw.name} must be a number "
+                             f"(the input does not depend on the state), got "
+                             f"{value!r}") from None
 
 
 @dataclass
@@ -115,6 +132,7 @@ class Model:
         self.state = sp.Symbol("s", real=True)
         self.variables: dict[str, Variable] = {}
         self.streams: list[Variable] = []  # observation streams after the first
+        self.inputs: list[Variable] = []  # per-step covariate columns (model.input)
         self.transition_family = None
         self.initial_distribution = Uniform()
         self.reward_spec = None  # sympy expression, "recorded" or None
@@ -159,9 +177,48 @@ class Model:
             raise ModelError(f"model {self.name!r}: features must be fd.Real(dim), got {space!r}")
         return self._declare("features", "features", space, name)
 
+    def input(self, name: str, space: Real | Discrete, draw: Family | None = None):
+        """Declare a per-step covariate column, read from the data key (or table column)
+        `name`; returns its sympy symbol (a tuple ``name0, name1, ...`` for ``Real(d)``).
+
+        Inputs are given, never modelled: they may appear in any family's parameter
+        expressions, with `fd.coef` coefficients (``p=fd.sigmoid(b0 + b1*u)``), and every
+        step inside a sequence needs a finite value.
+
+        Parameters
+        ----------
+        name
+            The symbol's name and the data key.
+        space
+            ``fd.Real()``, ``fd.Real(d)`` or ``fd.Discrete(n)``.
+        draw
+            A family with numeric parameters, such as ``fd.Normal(loc=0, scale=1)``, that
+            `fabdsl simulate` draws the input from, independently at every step (the data
+            of a fit always give the inputs). Without it, simulating this model is an error.
+        """
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ModelError(f"model {self.name!r}: model.input needs a name that is a Python "
+                             f"identifier, got {name!r}")
+        taken = [v.key for v in self.declared()] + \
+            [str(sym) for v in self.declared() for sym in v.symbols]
+        reserved = ("observations", "actions", "rewards", "lengths", "states", "features",
+                    "seed", "reward", "state", "x", "s", "c")
+        if name in taken or name in reserved:
+            raise ModelError(
+                f"model {self.name!r}: model.input({name!r}, ...) needs a name of its own; "
+                f"{name!r} is {'reserved' if name in reserved else 'already declared'}"
+            )
+        if draw is not None:
+            _check_draw(self.name, name, draw)
+        var = self._variable("input", name, space, name)
+        var.family = draw
+        self.inputs.append(var)
+        return var.symbol
+
     def declared(self) -> list[Variable]:
-        """Every declared data column: action, observation, features, further streams."""
-        return list(self.variables.values()) + list(self.streams)
+        """Every declared data column: action, observation, features, further streams,
+        inputs."""
+        return list(self.variables.values()) + list(self.streams) + list(self.inputs)
 
     def _declare(self, role, key, space, name):
         if role in self.variables:
