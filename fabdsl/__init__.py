@@ -49,7 +49,7 @@ _EXPORTS = {
     "simplex": ".language.constraints", "unit_interval": ".language.constraints",
     "FixedInitial": ".language.dynamics", "Learned": ".language.dynamics",
     "NearestRank": ".language.dynamics", "Tabular": ".language.dynamics",
-    "Uniform": ".language.dynamics",
+    "Uniform": ".language.dynamics", "Softmax": ".language.dynamics",
     "Categorical": ".language.families", "Family": ".language.families",
     "Free": ".language.families", "Laplace": ".language.families",
     "Normal": ".language.families", "free": ".language.families",

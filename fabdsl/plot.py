@@ -476,6 +476,10 @@ def plot_transitions(result, ax=None):
     """
     d = _as_dict(result)
     trans = d["transition"]
+    if "probs" not in trans:
+        raise FabdslError(f"plot_transitions draws a tabular or nearest-rank transition; the "
+                          f"{trans.get('family')} transition's probabilities change from step "
+                          f"to step with its features")
     probs = np.asarray(trans["probs"], dtype=float)
     values = [f"{float(s['value']):g}" for s in d["states"]]
     if probs.ndim == 1:  # nearest-rank: lambda_j, the j-th nearest state value

@@ -253,7 +253,8 @@ class FitResult(ModelByReference):
                 lines.append(f"{role} complexity per state: " + "; ".join(
                     _complexity(c.get(role, {})) for c in chosen))
         trans = params["transition"]
-        lines.append(f"transition ({trans['family']}): {_fmt(trans['probs'])}")
+        shown = trans["probs"] if "probs" in trans else trans.get("coef")
+        lines.append(f"transition ({trans['family']}): {_fmt(shown)}")
         moves = [e for e in self.events if e.get("event") == "move"]
         if moves:
             lines.append("accepted moves: " + "; ".join(

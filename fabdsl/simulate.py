@@ -35,7 +35,12 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
                 rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
             act = draws["actions"][:, t] if "actions" in draws else np.zeros((n, 1))
-            s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))
+            if getattr(trans, "inputs", None):  # an input-driven transition: inputs at t + 1
+                probs = trans.step_probs(params["transition"], values, s, act,
+                                         {k: v[:, t + 1] for k, v in inputs.items()})
+            else:
+                probs = trans.step_probs(params["transition"], values, s, act)
+            s = _categorical(rng, probs)
     out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam) for fam in fams}
     for var in getattr(compiled.declaration, "inputs", []):
         out[var.key] = _squeeze(inputs[var.key], _Holder(var))

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import DataError, ModelError
 from ..io.data import Dataset
-from ..language.dynamics import NearestRank, Tabular
+from ..language.dynamics import NearestRank, Softmax, Tabular
 from ..language.model import Model
 from ..language.structured import LinearGaussian, Mixture, Multinomial, MultivariateNormal
 from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
@@ -23,6 +23,7 @@ from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
 from .multinomial import CompiledMultinomial
 from .mvn import CompiledMultivariateNormal
+from .softmax import SoftmaxTransition
 from .symbolic import broadcast, lambdify
 
 
@@ -107,6 +108,8 @@ class CompiledModel:
             )
         if isinstance(spec, NearestRank) and act is None:
             raise ModelError(f"{self.where}: NearestRank needs an action space")
+        if isinstance(spec, Softmax):
+            SoftmaxTransition(spec, self.declaration, None, self.where)  # checks the features
 
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
@@ -150,6 +153,8 @@ class CompiledModel:
         """
         spec = self.declaration.transition_spec
         act = self.declaration.variables.get("action")
+        if isinstance(spec, Softmax):
+            return SoftmaxTransition(spec, self.declaration, data, self.where)
         if isinstance(spec, NearestRank):
             if data is None:
                 shape = (1, 1, act.space.width)

@@ -76,6 +76,10 @@ def check_capabilities(problem, n_parts: int) -> None:
         raise ValueError(
             f"the {' and '.join(refused)} family cannot be fitted {where}: its M-step is "
             f"not a sum over the data's parts (Emission.partial / solve)")
+    if n_parts > 1 and not getattr(problem.transition, "distributable", True):
+        raise ValueError(
+            f"the {problem.transition.describe()} transition cannot be fitted on sharded "
+            f"data: its statistics are per step, not a sum over the data's parts")
 
 
 # ---- handles and results ----------------------------------------------------------------------

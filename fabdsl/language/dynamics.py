@@ -58,3 +58,29 @@ class Learned:
 
     def describe(self) -> str:
         return "learned"
+
+
+@dataclass(frozen=True)
+class Softmax:
+    """A multinomial-logit transition driven by inputs and actions (an IOHMM):
+
+        p(s_t = j | s_{t-1} = i, z_t) = exp(w_ij . z_t) / sum_l exp(w_il . z_t),
+
+    with z_t = (1, features evaluated at step t) and w_ii = 0 (staying is the reference).
+    `features` are expressions of declared inputs (their value at the step entered, t) and
+    of the action symbols (the previous step's action, a_{t-1}, as for `Tabular` and
+    `NearestRank`). Each from-state has (K - 1)(1 + len(features)) free coefficients,
+    penalised with its departures like a tabular row.
+    """
+
+    features: tuple = ()
+
+    def __post_init__(self):
+        feats = self.features
+        if not isinstance(feats, (list, tuple)):
+            feats = (feats,)
+        object.__setattr__(self, "features", tuple(sp.sympify(f) for f in feats))
+
+    def describe(self) -> str:
+        names = ", ".join(map(str, self.features)) or "intercept only"
+        return f"softmax(features=[{names}])"

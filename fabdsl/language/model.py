@@ -8,7 +8,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from .dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from .dynamics import FixedInitial, Learned, NearestRank, Softmax, Tabular, Uniform
 from .families import Family
 from .spaces import Discrete, Real
 from .structured import Structured
@@ -280,12 +280,12 @@ class Model:
                 f"fd.Normal(...), fd.Mixture(...) or fd.LinearGaussian(...), got {family!r}"
             )
 
-    def transition(self, family: Tabular | NearestRank) -> None:
-        """Declare the transition family p(s_t | s_{t-1}, a_{t-1})."""
-        if not isinstance(family, (Tabular, NearestRank)):
+    def transition(self, family: Tabular | NearestRank | Softmax) -> None:
+        """Declare the transition family p(s_t | s_{t-1}, a_{t-1}[, inputs_t])."""
+        if not isinstance(family, (Tabular, NearestRank, Softmax)):
             raise ModelError(
-                f"model {self.name!r}: the transition must be fd.Tabular(...) or "
-                f"fd.NearestRank(...), got {family!r}"
+                f"model {self.name!r}: the transition must be fd.Tabular(...), "
+                f"fd.NearestRank(...) or fd.Softmax(...), got {family!r}"
             )
         self.transition_family = family
 
