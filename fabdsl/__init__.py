@@ -50,6 +50,7 @@ _EXPORTS = {
     "FixedInitial": ".language.dynamics", "Learned": ".language.dynamics",
     "NearestRank": ".language.dynamics", "Tabular": ".language.dynamics",
     "Uniform": ".language.dynamics", "Softmax": ".language.dynamics",
+    "Stationary": ".language.dynamics",
     "Categorical": ".language.families", "Family": ".language.families",
     "Free": ".language.families", "Laplace": ".language.families",
     "Normal": ".language.families", "free": ".language.families",

@@ -15,7 +15,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from ..language.dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from ..language.dynamics import FixedInitial, Learned, NearestRank, Stationary, Tabular, Uniform
 from .symbolic import broadcast, lambdify
 
 TINY = 1e-300
@@ -341,8 +341,9 @@ class InitialDistribution:
                     f"state, got {spec.probs}"
                 )
             self.fixed = probs / probs.sum()
-        elif not isinstance(spec, (Uniform, Learned)):
+        elif not isinstance(spec, (Uniform, Learned, Stationary)):
             raise ModelError(f"{where}: unknown initial distribution {spec!r}")
+        self.stationary = isinstance(spec, Stationary)
 
     def describe(self) -> str:
         return self.spec.describe()
@@ -378,3 +379,55 @@ class InitialDistribution:
         if not self.learned:
             return self.init_params(K, states)
         return {"probs": _checked_probs(obj["probs"], (K,), "initial probs")}
+
+
+def stationary_vector(A: np.ndarray) -> np.ndarray:
+    """pi with pi A = pi and sum pi = 1 for a row-stochastic (K, K) matrix A: the least
+    squares solution of the stacked system [A' - I; 1'] pi = [0; 1] (exact for an
+    irreducible chain; for a reducible one, a solution), clipped at 0 and normalised."""
+    K = A.shape[0]
+    system = np.vstack([A.T - np.eye(K), np.ones((1, K))])
+    rhs = np.concatenate([np.zeros(K), [1.0]])
+    pi = np.linalg.lstsq(system, rhs, rcond=None)[0]
+    pi = np.maximum(pi, 0.0)
+    return pi / pi.sum() if pi.sum() > 0 else np.full(K, 1.0 / K)
+
+
+class StationaryCoupling:
+    """The M-step hook of `fd.Stationary()`: p0 = stationary vector of the transition.
+
+    p0 then depends on the transition's parameters, so the two maximise one objective,
+    sum_k first_k log p0_k + E[log transitions]; it has no closed form. The transition's
+    own M-step (which ignores the first steps) gives a direction: the rows move from the
+    previous ones towards it by the largest of 1, 1/2, 1/4, ... that does not lower the
+    joint objective (a generalised EM step, so the criterion still never decreases);
+    if none does, the previous parameters stay."""
+
+    def __init__(self, transition):
+        self.transition = transition
+
+    def matrix(self, params) -> np.ndarray:
+        return np.asarray(params["probs"], dtype=float)[0]
+
+    def initial(self, params) -> dict:
+        return {"probs": stationary_vector(self.matrix(params))}
+
+    def __call__(self, stats, first, previous, candidate) -> tuple[dict, dict]:
+        """(transition, initial) parameters; previous is None or {"transition", "initial"}."""
+        if previous is None:
+            return candidate, self.initial(candidate)
+
+        def objective(tp, p0):
+            return (float(first @ np.log(np.maximum(p0["probs"], TINY)))
+                    + self.transition.expected_loglik(stats, tp))
+
+        before = objective(previous["transition"], previous["initial"])
+        old, new = previous["transition"]["probs"], candidate["probs"]
+        step = 1.0
+        while step > 2.0**-30:
+            tp = {"probs": (1 - step) * old + step * new}
+            p0 = self.initial(tp)
+            if objective(tp, p0) >= before:
+                return tp, p0
+            step /= 2
+        return previous["transition"], previous["initial"]

@@ -14,10 +14,15 @@ import numpy as np
 
 from ..errors import DataError, ModelError
 from ..io.data import Dataset
-from ..language.dynamics import NearestRank, Softmax, Tabular
+from ..language.dynamics import NearestRank, Softmax, Stationary, Tabular
 from ..language.model import Model
 from ..language.structured import LinearGaussian, Mixture, Multinomial, MultivariateNormal
-from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
+from .dynamics import (
+    InitialDistribution,
+    NearestRankTransition,
+    StationaryCoupling,
+    TabularTransition,
+)
 from .family import K_SYMBOL, CompiledFamily
 from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
@@ -108,6 +113,12 @@ class CompiledModel:
             )
         if isinstance(spec, NearestRank) and act is None:
             raise ModelError(f"{self.where}: NearestRank needs an action space")
+        if isinstance(self.declaration.initial_distribution, Stationary) and not (
+                isinstance(spec, Tabular) and not spec.by_action):
+            raise ModelError(
+                f"{self.where}: the initial distribution fd.Stationary() is the stationary "
+                f"vector of one transition matrix; it needs fd.Tabular() (without "
+                f"by_action), but the transition is {spec.describe()}")
         if isinstance(spec, Softmax):
             SoftmaxTransition(spec, self.declaration, None, self.where)  # checks the features
 
@@ -142,8 +153,11 @@ class CompiledModel:
 
     def initial_piece(self, n_sequences: int = 1) -> InitialDistribution:
         """The initial distribution, for `n_sequences` first steps."""
-        return InitialDistribution(self.declaration.initial_distribution, self.n_max,
+        init = InitialDistribution(self.declaration.initial_distribution, self.n_max,
                                    n_sequences, self.where)
+        if init.stationary:
+            init.couple = StationaryCoupling(self.transition_piece())
+        return init
 
     def transition_piece(self, data: Dataset | None = None):
         """The transition family, bound to the previous actions of `data` (if given).

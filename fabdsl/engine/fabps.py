@@ -226,6 +226,11 @@ class Engine:
         prev_init = previous["initial"] if previous is not None else \
             self.p.initial.init_params(len(states), states)
         initial = self.p.initial.mstep(q.first, prev_init)
+        couple = getattr(self.p.initial, "couple", None)
+        if couple is not None and trans_stats is not None:
+            # an initial distribution made from the transition (fd.Stationary): the two
+            # are fitted together by the initial piece's hook
+            transition, initial = couple(trans_stats, q.first, previous, transition)
         return {"emissions": emissions, "transition": transition, "initial": initial}
 
     def emission_mstep(self, i: int, q: Posterior, w: Weights, values, previous,

@@ -226,4 +226,7 @@ def spread_start(problem, states, q: np.ndarray | None, params: dict) -> dict:
     # one pseudo-count per from-state, spread evenly: no transition starts at zero
     out["transition"] = problem.transition.mstep(stats + 1.0 / K, values)
     out["initial"] = problem.initial.init_params(K, states)
+    couple = getattr(problem.initial, "couple", None)
+    if couple is not None:  # p0 made from the transition (fd.Stationary)
+        out["transition"], out["initial"] = couple(None, None, None, out["transition"])
     return out

@@ -71,4 +71,6 @@ def _params_from_json(compiled, obj, source):
         raise FabdslError(f"{source}: the model learns its initial distribution; give "
                           f"'initial': {{'probs': [...]}} with {K} entries")
     initial = init.from_json(obj.get("initial"), K, states)
+    if getattr(init, "couple", None) is not None:  # fd.Stationary: p0 from the transition
+        initial = init.couple.initial(transition)
     return states, {"emissions": emissions, "transition": transition, "initial": initial}

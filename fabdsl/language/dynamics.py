@@ -52,6 +52,16 @@ class FixedInitial:
 
 
 @dataclass(frozen=True)
+class Stationary:
+    """Initial probabilities equal to the stationary distribution of the transition
+    matrix, pi = pi A: no parameters of their own (a time-homogeneous `Tabular()`
+    transition)."""
+
+    def describe(self) -> str:
+        return "stationary"
+
+
+@dataclass(frozen=True)
 class Learned:
     """Initial probabilities learned: a simplex of K entries, K - 1 global parameters
     explaining the n first steps."""

@@ -8,7 +8,7 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from .dynamics import FixedInitial, Learned, NearestRank, Softmax, Tabular, Uniform
+from .dynamics import FixedInitial, Learned, NearestRank, Softmax, Stationary, Tabular, Uniform
 from .families import Family
 from .spaces import Discrete, Real
 from .structured import Structured
@@ -289,12 +289,13 @@ class Model:
             )
         self.transition_family = family
 
-    def initial(self, distribution: Uniform | FixedInitial | Learned) -> None:
+    def initial(self, distribution: Uniform | FixedInitial | Learned | Stationary) -> None:
         """Declare the initial distribution p0 (default uniform)."""
-        if not isinstance(distribution, (Uniform, FixedInitial, Learned)):
+        if not isinstance(distribution, (Uniform, FixedInitial, Learned, Stationary)):
             raise ModelError(
                 f"model {self.name!r}: the initial distribution must be fd.Uniform(), "
-                f"fd.FixedInitial(probs) or fd.Learned(), got {distribution!r}"
+                f"fd.FixedInitial(probs), fd.Learned() or fd.Stationary(), got "
+                f"{distribution!r}"
             )
         self.initial_distribution = distribution
 
