@@ -59,6 +59,7 @@ _EXPORTS = {
     "CategoricalLogits": ".language.families", "Coefficient": ".language.families",
     "coef": ".language.families", "sigmoid": ".language.families",
     "exp": ".language.families",
+    "shared": ".language.families", "Shared": ".language.families",
     "Model": ".language.model", "States": ".language.model", "Weights": ".language.model",
     "Discrete": ".language.spaces", "Real": ".language.spaces",
     "LinearGaussian": ".language.structured", "Mixture": ".language.structured",

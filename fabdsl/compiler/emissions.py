@@ -71,6 +71,13 @@ class FamilyEmission(ObservedRows, Emission):
     def n_free(self) -> int:
         return int(self.fam.count)
 
+    def global_groups(self, K: int) -> list[tuple[int, float]]:
+        """Parameters tied across states (fd.shared): one group, penalised with the
+        number of this part's observed steps (summed over parts by the engine)."""
+        if not getattr(self.fam, "shared_count", 0):
+            return []
+        return [(self.fam.shared_count, float(len(self.x)))]
+
     def log_density(self, params, values) -> np.ndarray:
         """(n, T, K), zero where the step is padding or the value is missing."""
         key = tuple(values.tolist())

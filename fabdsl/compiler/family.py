@@ -26,11 +26,17 @@ from sympy.core.function import AppliedUndef
 
 from ..errors import ModelError
 from ..language.constraints import Constraint, real, simplex
-from ..language.families import Coefficient, Family, Free
+from ..language.families import Coefficient, Family, Free, Shared
 from ..language.model import Variable
 from ..reductions import column_sums
 from . import cache
-from .mstep import ClosedFormMStep, LocalRows, NumericalMStep, derive_closed_form
+from .mstep import (
+    ClosedFormMStep,
+    JointNumericalMStep,
+    LocalRows,
+    NumericalMStep,
+    derive_closed_form,
+)
 from .symbolic import NoClosedFormError, broadcast, lambdify
 
 K_SYMBOL = sp.Symbol("K", integer=True, positive=True)
@@ -46,6 +52,7 @@ class FreeParam:
     size: int | None
     symbols: tuple[sp.Symbol, ...]
     coefficient: bool = False  # an `fd.coef` symbol inside a parameter expression
+    shared: bool = False  # `fd.shared`: one value for every state
 
 
 class CompiledFamily:
@@ -86,9 +93,16 @@ class CompiledFamily:
         self._check_numeric(space)
         self._logpdf = self.data_function(self.expr)
         self.count = sum(
-            (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free),
+            (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free
+             if not p.shared),
             sp.Integer(0),
         ) * self.width
+        # tied across states (fd.shared): counted once, in a global penalty group
+        self.shared_count = int(sum(
+            (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free
+             if p.shared),
+            sp.Integer(0),
+        ) * self.width)
         self.mstep = self._derive_mstep()
 
     def data_function(self, expr):
@@ -262,7 +276,8 @@ class CompiledFamily:
                 symbols = (sp.Symbol(name, real=True),)
             else:
                 symbols = tuple(sp.Symbol(f"{name}_{j}", real=True) for j in range(size))
-            self.free.append(FreeParam(name, constraint, size, symbols))
+            self.free.append(FreeParam(name, constraint, size, symbols,
+                                       shared=isinstance(binding, Shared)))
             return symbols[0] if size is None else list(symbols)
         return self._fixed_value(name, binding, size, default)
 
@@ -402,6 +417,10 @@ class CompiledFamily:
         """Closed form on centred data, else on raw data, else numerical; cached."""
         if not self.free:
             return None
+        if self.shared_count:  # the states' objectives no longer separate
+            names = ", ".join(p.name for p in self.free if p.shared)
+            return JointNumericalMStep(
+                self, reason=f"{names} shared across states: one optimisation over all states")
         if self.covariates:  # statistics of the value alone cannot summarise the inputs
             inputs = ", ".join(map(str, self.covariates))
             return NumericalMStep(self, reason=f"the parameters depend on the inputs {inputs}")
@@ -521,6 +540,11 @@ class CompiledFamily:
                 params[p.name] = np.full_like(mean, 0.5)
             else:
                 params[p.name] = mean
+        for p in self.free:  # a tied parameter starts at the states' weighted average
+            if p.shared:
+                share = (w_sum / max(float(np.sum(w_sum)), 1e-300))[:, None]
+                pooled = np.sum(share * params[p.name], axis=0, keepdims=True)
+                params[p.name] = np.broadcast_to(pooled, params[p.name].shape).copy()
         return params
 
     def project(self, params, floor):
@@ -589,7 +613,9 @@ class CompiledFamily:
     def describe_lines(self) -> list[str]:
         """What `fabdsl check` prints for this family, below its heading."""
         lines = [f"  log-density: {self.expr}",
-                 f"  free parameters per state: {self.describe_count()}",
+                 f"  free parameters per state: {self.describe_count()}"
+                 + (f"; shared across states (global): {self.shared_count}"
+                    if self.shared_count else ""),
                  f"  M-step: {self.mstep_kind}"]
         if self.mstep is not None and self.mstep.kind == "closed-form":
             if self.mstep.centred:
@@ -648,6 +674,11 @@ class CompiledFamily:
             if arr.shape != (K, want):
                 raise FabdslError(
                     f"{source}: {role} parameter {p.name!r} needs {want} entries per state"
+                )
+            if p.shared and not np.allclose(arr, arr[:1]):
+                raise FabdslError(
+                    f"{source}: {role} parameter {p.name!r} is shared across states "
+                    f"(fd.shared) but differs from state to state: {arr.ravel().tolist()}"
                 )
             if not np.all(p.constraint.feasible(arr)):
                 raise FabdslError(

@@ -149,6 +149,12 @@ class CompiledModel:
             out["policy"] = self.policy.count
         for fam in self.streams:
             out[f"observation {fam.variable.key}"] = fam.count
+        for fam in self.families:  # parameters tied across states (fd.shared)
+            if getattr(fam, "shared_count", 0):
+                label = "policy" if fam.role == "action" else fam.role
+                if fam in self.streams:
+                    label = f"observation {fam.variable.key}"
+                out[f"global {label}"] = fam.shared_count
         return out
 
     def initial_piece(self, n_sequences: int = 1) -> InitialDistribution:

@@ -224,23 +224,92 @@ class NumericalMStep:
         fam = self.fam
 
         def objective(u):
-            params = self._unpack(u)
-            f, grads = reduce("objective", k, u)
-            value_ = -f / total
-            grads = [-g / total for g in grads]
-            if not np.isfinite(value_):
-                return 1e300, np.zeros_like(u)
-            pieces, i = [], 0
-            for p in fam.free:
-                n = 1 if p.size is None else p.size
-                g = grads[i] if p.size is None else np.concatenate(grads[i : i + n], axis=1)
-                i += n
-                pieces.append(p.constraint.pullback(np.asarray(params[p.name]), g).ravel())
-            return value_, np.nan_to_num(np.concatenate(pieces))
+            return self._state_objective(reduce, k, total, u)
 
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
+
+    def _state_objective(self, reduce, k, total, u):
+        """-(1/total) sum_n w_nk log f(x_n) of state k at its unconstrained point u, and
+        its gradient in u; a non-finite value is 1e300 (the line search backs off)."""
+        fam = self.fam
+        params = self._unpack(u)
+        f, grads = reduce("objective", k, u)
+        value_ = -f / total
+        grads = [-g / total for g in grads]
+        if not np.isfinite(value_):
+            return 1e300, np.zeros_like(u)
+        pieces, i = [], 0
+        for p in fam.free:
+            n = 1 if p.size is None else p.size
+            g = grads[i] if p.size is None else np.concatenate(grads[i : i + n], axis=1)
+            i += n
+            pieces.append(p.constraint.pullback(np.asarray(params[p.name]), g).ravel())
+        return value_, np.nan_to_num(np.concatenate(pieces))
+
+    def _widths(self) -> list[int]:
+        """Unconstrained coordinates of each free parameter, in `fam.free` order."""
+        fam, out = self.fam, []
+        for p in fam.free:
+            cols = fam.width if p.size is None else p.size
+            out.append(cols - 1 if p.constraint is simplex else cols)
+        return out
+
+
+class JointNumericalMStep(NumericalMStep):
+    """L-BFGS over every state at once, for a family with parameters tied across states
+    (`fd.shared`): the objective sum_k sum_n w_nk log f(x_n | theta_k, shared) no longer
+    separates by state. The coordinates are each state's own parameters, then the shared
+    ones once; the shared gradient is the sum of the states' (chain rule through the tie).
+    States with no weight do not take part and keep their own parameters."""
+
+    def solve(self, reduce, values, previous, floor):
+        fam = self.fam
+        start = fam.project(previous, floor)
+        out = {name: np.array(v, dtype=float) for name, v in start.items()}
+        totals = reduce("total")
+        active = [k for k in range(len(values)) if totals[k] > 0]
+        if not active:
+            return fam.project(out, floor)
+        widths = self._widths()
+        bounds = np.cumsum([0, *widths])
+        own = np.concatenate([np.arange(bounds[j], bounds[j + 1])
+                              for j, p in enumerate(fam.free) if not p.shared]
+                             or [np.zeros(0, int)]).astype(int)
+        tied = np.concatenate([np.arange(bounds[j], bounds[j + 1])
+                               for j, p in enumerate(fam.free) if p.shared]).astype(int)
+        per_state = [self._pack({n: v[k : k + 1] for n, v in start.items()}) for k in active]
+        grand = float(sum(totals[k] for k in active))
+        x0 = np.concatenate([u[own] for u in per_state] + [per_state[0][tied]])
+        n_own = len(own)
+
+        def state_point(x, j):
+            u = np.empty(bounds[-1])
+            u[own] = x[j * n_own : (j + 1) * n_own]
+            u[tied] = x[len(active) * n_own :]
+            return u
+
+        def objective(x):
+            f, grad = 0.0, np.zeros_like(x)
+            for j, k in enumerate(active):
+                fk, gk = self._state_objective(reduce, k, grand, state_point(x, j))
+                if fk >= 1e300:
+                    return 1e300, np.zeros_like(x)
+                f += fk
+                grad[j * n_own : (j + 1) * n_own] = gk[own]
+                grad[len(active) * n_own :] += gk[tied]
+            return f, grad
+
+        res = minimize(objective, x0, jac=True, method="L-BFGS-B",
+                       options={"maxiter": 1000, "ftol": 1e-15, "gtol": 1e-10})
+        for j, k in enumerate(active):
+            for name, v in self._unpack(state_point(res.x, j)).items():
+                out[name][k] = v[0]
+        for p in fam.free:  # an empty state takes the tied value too
+            if p.shared:
+                out[p.name][:] = out[p.name][active[0]]
+        return fam.project(out, floor)
 
 
 class LocalRows:

@@ -86,7 +86,8 @@ class DataPart:
         return self.p.data.sequences(np.arange(1), "first sequence")
 
     def global_groups(self, K: int) -> list:
-        return self.p.transition.global_groups(K) + self.p.initial.global_groups(K)
+        shared = [g for e in self.p.emissions for g in e.global_groups(K)]
+        return shared + self.p.transition.global_groups(K) + self.p.initial.global_groups(K)
 
     def column_sums(self, i: int):
         return self.p.emissions[i].column_sums()

@@ -45,6 +45,10 @@ class Emission:
         """Free parameters per state (D of its wFIC penalty) for a fixed-size family."""
         raise NotImplementedError
 
+    def global_groups(self, K: int) -> list[tuple[int, float]]:
+        """(D_g, N_g) of parameters the family shares across states (none by default)."""
+        return []
+
     def state_dims(self, params: dict, K: int) -> np.ndarray:
         """(K,) parameters penalised with the state's occupancy: N_k, or W_k for a policy.
 

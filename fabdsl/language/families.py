@@ -28,6 +28,27 @@ class Free:
     constraint: Constraint | None = None
 
 
+@dataclass(frozen=True)
+class Shared(Free):
+    """A parameter tied across the hidden states: one value for all of them."""
+
+
+def shared(constraint: Constraint | None = None) -> Shared:
+    """Mark a family parameter as shared: one value for every hidden state (the one
+    variance of a Markov-switching regression), estimated from all states' steps together
+    and counted once, in the global penalty group.
+
+    Parameters
+    ----------
+    constraint
+        Overrides the family's declared constraint (`fd.positive`, ...).
+    """
+    if constraint is not None and not isinstance(constraint, Constraint):
+        raise ModelError(f"fd.shared() takes a constraint such as fd.positive, got "
+                         f"{constraint!r}")
+    return Shared(constraint)
+
+
 class Coefficient(sp.Symbol):
     """A free coefficient inside a parameter expression (``p=fd.sigmoid(b0 + b1*u)``):
     a real number estimated per hidden state, like a parameter left `free()`."""
@@ -142,6 +163,8 @@ class Family:
 
 
 def _show(value) -> str:
+    if isinstance(value, Shared):
+        return f"shared({value.constraint or ''})"
     if isinstance(value, Free):
         return f"free({value.constraint or ''})"
     return str(value)
