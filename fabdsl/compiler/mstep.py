@@ -221,8 +221,6 @@ class NumericalMStep:
         return fam.project(out, floor)
 
     def _fit_state(self, reduce, k, total, start):
-        fam = self.fam
-
         def objective(u):
             return self._state_objective(reduce, k, total, u)
 
