@@ -30,7 +30,8 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
         hidden[:, t] = s
         for i, fam in enumerate(fams):
             context = {"observation": draws["observations"][:, t],
-                       "inputs": {k: v[:, t] for k, v in inputs.items()}}
+                       "inputs": {**{k: v[:, t] for k, v in inputs.items()},
+                                  **_lags(compiled, draws, t)}}
             draws[fam.variable.key][:, t] = fam.sample(
                 rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
@@ -81,6 +82,16 @@ def _input_draws(compiled, n: int, T: int, rng) -> dict[str, np.ndarray]:
             kwargs[name] = np.broadcast_to(value, (size,) + value.shape).copy()
         draw = np.asarray(fam.sample(rng, **kwargs), dtype=float)
         out[var.key] = draw.reshape(n, T, var.space.width)
+    return out
+
+
+def _lags(compiled, draws, t: int) -> dict[str, np.ndarray]:
+    """Each declared lag at step t: its stream's draw at t - 1 (the start at t = 0)."""
+    out = {}
+    for var in getattr(compiled.declaration, "lags", []):
+        column = draws[var.source.key]
+        out[var.key] = column[:, t - 1] if t > 0 else np.full(column.shape[0:1] + (1,),
+                                                                var.start)
     return out
 
 

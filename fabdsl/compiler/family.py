@@ -84,6 +84,7 @@ class CompiledFamily:
         self.covariate_columns = [(self.input_symbols[sym].key,
                                    self.input_symbols[sym].symbols.index(sym))
                                   for sym in self.covariates]
+        self._covariate_vars = [self.input_symbols[sym] for sym in self.covariates]
         if self.covariates and space.dim is not None:
             raise ModelError(
                 f"{where}: {family.name} on the vector space {space.describe()} uses the "
@@ -636,8 +637,10 @@ class CompiledFamily:
         from .emissions import FamilyEmission
 
         if self.covariates:  # the inputs as trailing columns of the rows (`data_function`)
-            x = np.concatenate([x] + [_input_column(data, key, self.where)[..., j : j + 1]
-                                      for key, j in self.covariate_columns], axis=-1)
+            x = np.concatenate([x] + [_input_column(data, var, self.where)[..., j : j + 1]
+                                      for var, (_, j) in zip(self._covariate_vars,
+                                                             self.covariate_columns,
+                                                             strict=True)], axis=-1)
         return FamilyEmission(self, x, mask, weighted)
 
     # ---- parameters as JSON ------------------------------------------------------------
@@ -689,8 +692,19 @@ class CompiledFamily:
         return params
 
 
-def _input_column(data, key: str, where: str) -> np.ndarray:
-    """The input `key` of a data set, (n, T, width)."""
+def _input_column(data, var, where: str) -> np.ndarray:
+    """The input (or lag) `var` of a data set, (n, T, width).
+
+    A lag is its stream shifted by one step, with the declared start before each
+    sequence's first step (a NaN at t - 1 stays NaN: the step is then missing)."""
+    if var.role == "lag":
+        source = var.source.key
+        column = data.observations if source == "observations" else data.streams[source]
+        lag = np.empty_like(column)
+        lag[:, 0] = var.start
+        lag[:, 1:] = column[:, :-1]
+        return lag
+    key = var.key
     inputs = getattr(data, "inputs", None) or {}
     if key not in inputs:
         from ..errors import DataError

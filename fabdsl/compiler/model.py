@@ -350,7 +350,7 @@ def compile_piece(family, variable, model: Model, where: str):
     if isinstance(family, Multinomial):
         return CompiledMultinomial(family, variable, where)
     return CompiledFamily(family, variable, model.state, where,
-                          inputs=getattr(model, "inputs", ()))
+                          inputs=[*getattr(model, "inputs", ()), *getattr(model, "lags", ())])
 
 
 def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:

@@ -78,6 +78,8 @@ class Variable:
     space: Real | Discrete
     symbols: tuple[sp.Symbol, ...]
     family: Family | None = None  # for an input: the distribution `simulate` draws it from
+    source: Variable | None = None  # for a lag: the observation stream it lags
+    start: float = 0.0  # for a lag: the value before each sequence's first step
 
     @property
     def symbol(self):
@@ -133,6 +135,7 @@ class Model:
         self.variables: dict[str, Variable] = {}
         self.streams: list[Variable] = []  # observation streams after the first
         self.inputs: list[Variable] = []  # per-step covariate columns (model.input)
+        self.lags: list[Variable] = []  # previous observations (model.lag)
         self.transition_family = None
         self.initial_distribution = Uniform()
         self.reward_spec = None  # sympy expression, "recorded" or None
@@ -213,6 +216,47 @@ class Model:
         var = self._variable("input", name, space, name)
         var.family = draw
         self.inputs.append(var)
+        return var.symbol
+
+    def lag(self, symbol, start: float = 0.0):
+        """The previous observation of a stream, o_{t-1}, as a symbol for family parameter
+        expressions (an autoregressive observation: ``fd.Normal(loc=c + phi*lag, ...)``).
+
+        Parameters
+        ----------
+        symbol
+            A declared scalar observation symbol (the first stream or a further one).
+        start
+            The value taken for o_{-1} at each sequence's first step.
+
+        The lag is computed from the data (a missing o_{t-1} makes the step missing for
+        the families that use it) and generated step by step by `fabdsl simulate`.
+        """
+        stream = next((v for v in self.declared()
+                       if v.role == "observation" and v.space.dim is None
+                       and (symbol is v.symbol or symbol == v.symbol)), None)
+        if stream is None:
+            raise ModelError(
+                f"model {self.name!r}: model.lag({symbol!r}) needs a declared scalar "
+                f"observation symbol (model.observation(fd.Real()) returns one)")
+        try:
+            start = float(start)
+        except (TypeError, ValueError):
+            raise ModelError(f"model {self.name!r}: model.lag(..., start=...) must be a "
+                             f"number, got {start!r}") from None
+        if not np.isfinite(start):
+            raise ModelError(f"model {self.name!r}: model.lag(..., start={start}) must be "
+                             f"finite")
+        existing = next((v for v in self.lags if v.source is stream), None)
+        if existing is not None:
+            if existing.start != start:
+                raise ModelError(f"model {self.name!r}: the lag of {stream.symbol} is "
+                                 f"declared twice with different starts")
+            return existing.symbol
+        name = f"{stream.symbol}_lag"
+        var = self._variable("lag", f"{stream.key}@lag", stream.space, name)
+        var.source, var.start = stream, start
+        self.lags.append(var)
         return var.symbol
 
     def declared(self) -> list[Variable]:
