@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import DataError, ModelError
 from ..io.data import Dataset
-from ..language.dynamics import NearestRank, Softmax, Stationary, Tabular
+from ..language.dynamics import LogScore, NearestRank, Softmax, Stationary, Tabular
 from ..language.model import Model
 from ..language.structured import LinearGaussian, Mixture, Multinomial, MultivariateNormal
 from .dynamics import (
@@ -28,6 +28,7 @@ from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
 from .multinomial import CompiledMultinomial
 from .mvn import CompiledMultivariateNormal
+from .score import LogScoreTransition
 from .softmax import SoftmaxTransition
 from .symbolic import broadcast, lambdify
 
@@ -121,6 +122,8 @@ class CompiledModel:
                 f"by_action), but the transition is {spec.describe()}")
         if isinstance(spec, Softmax):
             SoftmaxTransition(spec, self.declaration, None, self.where)  # checks the features
+        if isinstance(spec, LogScore):
+            LogScoreTransition(spec, self.declaration, None, self.where)  # checks the score
 
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
@@ -175,6 +178,8 @@ class CompiledModel:
         act = self.declaration.variables.get("action")
         if isinstance(spec, Softmax):
             return SoftmaxTransition(spec, self.declaration, data, self.where)
+        if isinstance(spec, LogScore):
+            return LogScoreTransition(spec, self.declaration, data, self.where)
         if isinstance(spec, NearestRank):
             if data is None:
                 shape = (1, 1, act.space.width)

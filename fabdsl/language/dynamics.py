@@ -94,3 +94,29 @@ class Softmax:
     def describe(self) -> str:
         names = ", ".join(map(str, self.features)) or "intercept only"
         return f"softmax(features=[{names}])"
+
+
+# the state values a user-declared transition's log-score is written in
+s_prev = sp.Symbol("s_prev", real=True)
+s_next = sp.Symbol("s_next", real=True)
+
+
+@dataclass(frozen=True)
+class LogScore:
+    """A user-declared transition by its (unnormalised) log-probability:
+
+        p(s_t = j | s_{t-1} = i) = exp(score(v_i, v_j)) / sum_l exp(score(v_i, v_l)),
+
+    `score` an expression of `fd.s_prev` and `fd.s_next` (the two states' values), of
+    declared inputs (at step t) and the action (at t - 1), and of `fd.coef` coefficients.
+    The coefficients are global (the state values carry the dependence on the states):
+    one penalty group of their count, with the number of transitions.
+    """
+
+    score: sp.Expr
+
+    def __post_init__(self):
+        object.__setattr__(self, "score", sp.sympify(self.score))
+
+    def describe(self) -> str:
+        return f"log-score({self.score})"

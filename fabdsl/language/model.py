@@ -8,7 +8,16 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from .dynamics import FixedInitial, Learned, NearestRank, Softmax, Stationary, Tabular, Uniform
+from .dynamics import (
+    FixedInitial,
+    Learned,
+    LogScore,
+    NearestRank,
+    Softmax,
+    Stationary,
+    Tabular,
+    Uniform,
+)
 from .families import Family
 from .spaces import Discrete, Real
 from .structured import Structured
@@ -326,10 +335,10 @@ class Model:
 
     def transition(self, family: Tabular | NearestRank | Softmax) -> None:
         """Declare the transition family p(s_t | s_{t-1}, a_{t-1}[, inputs_t])."""
-        if not isinstance(family, (Tabular, NearestRank, Softmax)):
+        if not isinstance(family, (Tabular, NearestRank, Softmax, LogScore)):
             raise ModelError(
                 f"model {self.name!r}: the transition must be fd.Tabular(...), "
-                f"fd.NearestRank(...) or fd.Softmax(...), got {family!r}"
+                f"fd.NearestRank(...), fd.Softmax(...) or fd.LogScore(...), got {family!r}"
             )
         self.transition_family = family
 
