@@ -295,3 +295,16 @@ def test_simulate_without_a_draw_and_data_without_the_input_are_named():
     bad[1, 3] = np.nan
     with pytest.raises(DataError, match=r"'u'.*NaN or infinity at sequence 1, step 3"):
         dataset_from_arrays(m, {"observations": obs, "u": bad})
+
+
+def test_a_sigmoid_link_stays_exact_at_extreme_logits():
+    """log(1 - sigmoid(z)) is rewritten as -z - log(1 + e^-z): finite and exact where
+    1 - sigmoid(z) rounds to 0 (z > 37)."""
+    from scipy.special import log_expit
+
+    fam = compile_model(bernoulli_model(1)).observation
+    z = np.array([-300.0, -40.0, -5.0, 0.0, 5.0, 40.0, 300.0])
+    params = {"b0": np.zeros((1, 1)), "b1": np.ones((1, 1))}
+    for x, want in ((1.0, log_expit(z)), (0.0, log_expit(-z))):
+        got = fam.log_density(np.c_[np.full_like(z, x), z], np.array([1.0]), params)[:, 0]
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)

@@ -91,6 +91,8 @@ class CompiledFamily:
                 f"inputs {', '.join(map(str, self.covariates))}; a family with inputs needs a "
                 f"scalar space (fd.Real() or fd.Discrete(n)); declare one stream per entry"
             )
+        if self._uses_inputs_or_coefficients:
+            self.expr = _separate_logs(self.expr)
         self._check_numeric(space)
         self._logpdf = self.data_function(self.expr)
         self.count = sum(
@@ -713,3 +715,14 @@ def _input_column(data, var, where: str) -> np.ndarray:
         raise DataError(f"{source}: {where} uses the input {key!r}, which these data do not "
                         f"hold (a key or table column {key!r})")
     return inputs[key]
+
+
+def _separate_logs(expr: sp.Expr) -> sp.Expr:
+    """log(1 - 1/(1 + e^-z)) as -z - log(1 + e^-z), and the like: each log's argument
+    over a common denominator, and the log of the quotient split. A link such as
+    fd.sigmoid otherwise rounds 1 - p to 0 in float64 once |z| > 37 (log 0 = -inf); split,
+    it stays finite and accurate far beyond."""
+    def split(arg):
+        return sp.expand_log(sp.log(sp.factor_terms(sp.together(arg))), force=True)
+
+    return expr.replace(lambda e: isinstance(e, sp.log), lambda e: split(e.args[0]))
