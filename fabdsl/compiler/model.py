@@ -206,6 +206,14 @@ class CompiledModel:
                  f"{', '.join(f'{v:g}' for v in self.values)}; discount {self.discount:g}; "
                  f"weights {self.weights.transform}/{self.weights.normalise} "
                  f"(tau {self.weights.tau:g})"]
+        for var in getattr(d, "inputs", []):
+            drawn = (f"simulate draws it from {var.family!r}" if var.family is not None
+                     else "simulate needs draw=")
+            lines.append(f"input {var.key!r}: {var.space.describe()} (data key or column "
+                         f"{var.key!r}; {drawn})")
+        for var in getattr(d, "lags", []):
+            lines.append(f"lag {var.symbol}: the previous {var.source.symbol}, "
+                         f"{var.start:g} before each sequence's first step")
         for fam in self.families:
             label = "policy" if fam.role == "action" else fam.role
             if fam in self.streams:
