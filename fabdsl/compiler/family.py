@@ -404,9 +404,12 @@ class CompiledFamily:
             entries = value if isinstance(value, list) else [value]
             if any(sp.sympify(e).free_symbols - {self.s} for e in entries):
                 continue  # of inputs and coefficients: a link such as fd.sigmoid keeps it
-            arr = np.array(
-                [[float(sp.sympify(e).subs(self.s, v)) for e in entries] for v in values]
-            )
+            # one vectorised evaluation per entry over all values: a sympy substitution per
+            # state took 49 s at K = 100000
+            values = np.asarray(values, dtype=float)
+            arr = np.stack([np.broadcast_to(np.asarray(
+                sp.lambdify(self.s, sp.sympify(e), "numpy")(values), dtype=float),
+                values.shape) for e in entries], axis=1)
             ok = constraint.feasible(arr if isinstance(value, list) else arr[:, 0])
             if not np.all(ok):
                 bad = values[~np.atleast_1d(ok)][0]
