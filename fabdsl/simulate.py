@@ -3,6 +3,8 @@ sees the state, a_t ~ pi_{s_t})."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from .guards import check_simulate_memory
@@ -27,33 +29,52 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
     hidden = np.zeros((n, T), dtype=np.int64)
     # by data key: "observations", "actions" and each further stream's name
     draws = {f.variable.key: np.zeros((n, T, f.variable.space.width)) for f in fams}
+    inputs = _input_draws(compiled, n, T, rng)
     for t in range(T):
         hidden[:, t] = s
         for i, fam in enumerate(fams):
-            context = {"observation": draws["observations"][:, t]}
+            context = {"observation": draws["observations"][:, t],
+                       "inputs": {**{k: v[:, t] for k, v in inputs.items()},
+                                  **_lags(compiled, draws, t)}}
             draws[fam.variable.key][:, t] = fam.sample(
                 rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
             act = draws["actions"][:, t] if "actions" in draws else np.zeros((n, 1))
-            s = _categorical(rng, trans.step_probs(params["transition"], values, s, act))
+            if getattr(trans, "inputs", None):  # an input-driven transition: inputs at t + 1
+                probs = trans.step_probs(params["transition"], values, s, act,
+                                         {k: v[:, t + 1] for k, v in inputs.items()})
+            else:
+                probs = trans.step_probs(params["transition"], values, s, act)
+            s = _categorical(rng, probs)
     out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam) for fam in fams}
+    for var in getattr(compiled.declaration, "inputs", []):
+        out[var.key] = _squeeze(inputs[var.key], _Holder(var))
     out["states"] = states[hidden]
+    # the simulated data as a data set holds them, for a policy's inputs and lags
+    columns = SimpleNamespace(observations=draws["observations"], inputs=inputs,
+                              streams={k: v for k, v in draws.items()
+                                       if k not in ("observations", "actions")})
     draws = {"observation": draws["observations"], "action": draws.get("actions")}
     if draws["action"] is None:
         del draws["action"]
     if record_rewards and compiled.reward_kind == "expression":
         out["rewards"] = _rewards(compiled, values[hidden], draws)
     if record_propensities and compiled.policy is not None:
-        out["propensities"] = _propensities(compiled, values, hidden, params, draws)
+        out["propensities"] = _propensities(compiled, values, hidden, params, draws,
+                                            columns)
     return out
 
 
-def _propensities(compiled, values, hidden, params, draws) -> np.ndarray:
+def _propensities(compiled, values, hidden, params, draws, columns) -> np.ndarray:
     """π_{s_t}(a_t) of each drawn action at its true state, (n, T): the logger's own
-    probability (discrete) or density (continuous), as off-policy evaluation reads it."""
+    probability (discrete) or density (continuous), as off-policy evaluation reads it.
+    A policy of inputs or lags reads them as a fit does, as trailing data columns."""
     n, T = hidden.shape
     flat = hidden.reshape(-1)
-    actions = draws["action"].reshape(n * T, -1)
+    x = compiled.policy.bind(draws["action"], np.ones((n, T), dtype=bool), False,
+                             columns).x if getattr(compiled.policy, "covariates", None) \
+        else draws["action"]
+    actions = x.reshape(n * T, -1)  # every simulated step is observed: rows in step order
     out = np.empty(n * T)
     pol = params["emissions"][1]
     for k in np.unique(flat):  # a loop over states, each vectorised over its steps
@@ -62,6 +83,47 @@ def _propensities(compiled, values, hidden, params, draws) -> np.ndarray:
                                             {p: np.asarray(v)[[k]] for p, v in pol.items()})
         out[rows] = np.exp(np.asarray(log_d)[:, 0])
     return out.reshape(n, T)
+
+
+class _Holder:
+    """What `_squeeze` reads of a family: its variable."""
+
+    def __init__(self, variable):
+        self.variable = variable
+
+
+def _input_draws(compiled, n: int, T: int, rng) -> dict[str, np.ndarray]:
+    """Each declared input, (n, T, width), drawn independently at every step from its
+    declared `draw` family (inputs are exogenous: they depend on no state)."""
+    from .errors import ModelError
+
+    out = {}
+    for var in getattr(compiled.declaration, "inputs", []):
+        fam = var.family
+        if fam is None:
+            raise ModelError(
+                f"{compiled.where}: simulating needs a distribution for the input {var.key!r}: "
+                f"declare it as model.input({var.key!r}, {var.space.describe()}, "
+                f"draw=fd.Normal(loc=0, scale=1)) (or any family with numeric parameters)"
+            )
+        size = n * T * (var.space.width if fam.elementwise else 1)
+        kwargs = {}
+        for name, value in fam.bindings.items():
+            value = np.asarray(value, dtype=float)
+            kwargs[name] = np.broadcast_to(value, (size,) + value.shape).copy()
+        draw = np.asarray(fam.sample(rng, **kwargs), dtype=float)
+        out[var.key] = draw.reshape(n, T, var.space.width)
+    return out
+
+
+def _lags(compiled, draws, t: int) -> dict[str, np.ndarray]:
+    """Each declared lag at step t: its stream's draw at t - 1 (the start at t = 0)."""
+    out = {}
+    for var in getattr(compiled.declaration, "lags", []):
+        column = draws[var.source.key]
+        out[var.key] = column[:, t - 1] if t > 0 else np.full(column.shape[0:1] + (1,),
+                                                                var.start)
+    return out
 
 
 def _rows(params: dict, s: np.ndarray) -> dict:

@@ -14,15 +14,22 @@ import numpy as np
 
 from ..errors import DataError, ModelError
 from ..io.data import Dataset
-from ..language.dynamics import NearestRank, Tabular
+from ..language.dynamics import LogScore, NearestRank, Softmax, Stationary, Tabular
 from ..language.model import Model
 from ..language.structured import LinearGaussian, Mixture, Multinomial, MultivariateNormal
-from .dynamics import InitialDistribution, NearestRankTransition, TabularTransition
+from .dynamics import (
+    InitialDistribution,
+    NearestRankTransition,
+    StationaryCoupling,
+    TabularTransition,
+)
 from .family import K_SYMBOL, CompiledFamily
 from .linear import CompiledLinearGaussian
 from .mixture import CompiledMixture
 from .multinomial import CompiledMultinomial
 from .mvn import CompiledMultivariateNormal
+from .score import LogScoreTransition
+from .softmax import SoftmaxTransition
 from .symbolic import broadcast, lambdify
 
 
@@ -107,6 +114,16 @@ class CompiledModel:
             )
         if isinstance(spec, NearestRank) and act is None:
             raise ModelError(f"{self.where}: NearestRank needs an action space")
+        if isinstance(self.declaration.initial_distribution, Stationary) and not (
+                isinstance(spec, Tabular) and not spec.by_action):
+            raise ModelError(
+                f"{self.where}: the initial distribution fd.Stationary() is the stationary "
+                f"vector of one transition matrix; it needs fd.Tabular() (without "
+                f"by_action), but the transition is {spec.describe()}")
+        if isinstance(spec, Softmax):
+            SoftmaxTransition(spec, self.declaration, None, self.where)  # checks the features
+        if isinstance(spec, LogScore):
+            LogScoreTransition(spec, self.declaration, None, self.where)  # checks the score
 
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
@@ -135,12 +152,21 @@ class CompiledModel:
             out["policy"] = self.policy.count
         for fam in self.streams:
             out[f"observation {fam.variable.key}"] = fam.count
+        for fam in self.families:  # parameters tied across states (fd.shared)
+            if getattr(fam, "shared_count", 0):
+                label = "policy" if fam.role == "action" else fam.role
+                if fam in self.streams:
+                    label = f"observation {fam.variable.key}"
+                out[f"global {label}"] = fam.shared_count
         return out
 
     def initial_piece(self, n_sequences: int = 1) -> InitialDistribution:
         """The initial distribution, for `n_sequences` first steps."""
-        return InitialDistribution(self.declaration.initial_distribution, self.n_max,
+        init = InitialDistribution(self.declaration.initial_distribution, self.n_max,
                                    n_sequences, self.where)
+        if init.stationary:
+            init.couple = StationaryCoupling(self.transition_piece())
+        return init
 
     def transition_piece(self, data: Dataset | None = None):
         """The transition family, bound to the previous actions of `data` (if given).
@@ -150,6 +176,10 @@ class CompiledModel:
         """
         spec = self.declaration.transition_spec
         act = self.declaration.variables.get("action")
+        if isinstance(spec, Softmax):
+            return SoftmaxTransition(spec, self.declaration, data, self.where)
+        if isinstance(spec, LogScore):
+            return LogScoreTransition(spec, self.declaration, data, self.where)
         if isinstance(spec, NearestRank):
             if data is None:
                 shape = (1, 1, act.space.width)
@@ -176,6 +206,14 @@ class CompiledModel:
                  f"{', '.join(f'{v:g}' for v in self.values)}; discount {self.discount:g}; "
                  f"weights {self.weights.transform}/{self.weights.normalise} "
                  f"(tau {self.weights.tau:g})"]
+        for var in getattr(d, "inputs", []):
+            drawn = (f"simulate draws it from {var.family!r}" if var.family is not None
+                     else "simulate needs draw=")
+            lines.append(f"input {var.key!r}: {var.space.describe()} (data key or column "
+                         f"{var.key!r}; {drawn})")
+        for var in getattr(d, "lags", []):
+            lines.append(f"lag {var.symbol}: the previous {var.source.symbol}, "
+                         f"{var.start:g} before each sequence's first step")
         for fam in self.families:
             label = "policy" if fam.role == "action" else fam.role
             if fam in self.streams:
@@ -324,7 +362,8 @@ def compile_piece(family, variable, model: Model, where: str):
         return CompiledMultivariateNormal(family, variable, where)
     if isinstance(family, Multinomial):
         return CompiledMultinomial(family, variable, where)
-    return CompiledFamily(family, variable, model.state, where)
+    return CompiledFamily(family, variable, model.state, where,
+                          inputs=[*getattr(model, "inputs", ()), *getattr(model, "lags", ())])
 
 
 def compile_model(model: Model, where: str = "model", source: str | None = None) -> CompiledModel:

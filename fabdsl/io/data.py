@@ -46,6 +46,8 @@ class Dataset:
         after the first (`model.observation` called again), by their data keys
     propensities : (n, T) float or None: the logger's probability (discrete action) or
         density (continuous) of each logged action; read only by off-policy evaluation
+    inputs : name -> (n, T, width) float, finite inside every sequence: the covariate
+        columns declared with `model.input`, by their data keys
     """
 
     observations: np.ndarray
@@ -58,6 +60,7 @@ class Dataset:
     categories: dict = dataclasses.field(default_factory=dict)
     streams: dict = dataclasses.field(default_factory=dict)
     propensities: np.ndarray | None = None
+    inputs: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_sequences(self) -> int:
@@ -90,7 +93,8 @@ class Dataset:
             lengths=self.lengths[idx], rewards=rows(self.rewards), states=rows(self.states),
             features=rows(self.features), source=f"{self.source} ({label})",
             streams={k: rows(v) for k, v in self.streams.items()},
-            propensities=rows(self.propensities))
+            propensities=rows(self.propensities),
+            inputs={k: rows(v) for k, v in self.inputs.items()})
 
 
 def concatenate(parts: list[Dataset], source: str) -> Dataset:
@@ -115,10 +119,13 @@ def concatenate(parts: list[Dataset], source: str) -> Dataset:
     streams = {k: np.concatenate([np.pad(p.streams[k], [(0, 0), (0, T - p.max_length), (0, 0)],
                                          constant_values=np.nan) for p in parts])
                for k in parts[0].streams}
+    inputs = {k: np.concatenate([np.pad(p.inputs[k], [(0, 0), (0, T - p.max_length), (0, 0)])
+                                 for p in parts])
+              for k in parts[0].inputs}
     return Dataset(stack("observations", np.nan), stack("actions", 0.0),
                    np.concatenate([p.lengths for p in parts]), stack("rewards", 0.0),
                    stack("states", 0), source, stack("features", 0.0), categories, streams,
-                   stack("propensities", 1.0))
+                   stack("propensities", 1.0), inputs)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -246,7 +253,8 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
     act_var = decl.variables.get("action")
     if "observations" not in arrays:
         raise DataError(f"{source}: key 'observations' is missing; found {sorted(arrays)}")
-    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - {v.key for v in getattr(decl, "streams", [])})
+    declared_keys = {v.key for v in [*getattr(decl, "streams", []), *getattr(decl, "inputs", [])]}
+    unknown = sorted(set(arrays) - set(KNOWN_KEYS) - declared_keys)
     if unknown:
         warnings.warn(f"{source}: ignoring unknown key(s) {', '.join(map(repr, unknown))}; the "
                       f"data contract reads {', '.join(KNOWN_KEYS)}", FabdslWarning, stacklevel=2)
@@ -299,10 +307,19 @@ def dataset_from_arrays(model, arrays: dict, source: str = "data") -> Dataset:
         _check_domain(actions, mask, act_var, source, "actions")
     for var in getattr(decl, "streams", []):
         _check_domain(streams[var.key], mask, var, source, var.key)
+    inputs = {}
+    for var in getattr(decl, "inputs", []):
+        inputs[var.key] = np.where(
+            mask[..., None],
+            _finite_steps(arrays, var.key, var.space, (n, T), mask, source,
+                          f"the input {var.key!r} ({var.space.describe()})"), 0.0)
+        if var.space.discrete:
+            _check_categories(inputs[var.key], mask, var.space.n, source, var.key,
+                              allow_nan=False)
     propensities = _propensities(arrays, act_var, (n, T), mask, source)
     obs = np.where(mask[..., None], obs, np.nan)
     return Dataset(obs, actions, lengths, rewards, states, source, features, streams=streams,
-                   propensities=propensities)
+                   propensities=propensities, inputs=inputs)
 
 
 def _propensities(arrays, act_var, shape, mask, source) -> np.ndarray | None:

@@ -8,7 +8,16 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ModelError
-from .dynamics import FixedInitial, Learned, NearestRank, Tabular, Uniform
+from .dynamics import (
+    FixedInitial,
+    Learned,
+    LogScore,
+    NearestRank,
+    Softmax,
+    Stationary,
+    Tabular,
+    Uniform,
+)
 from .families import Family
 from .spaces import Discrete, Real
 from .structured import Structured
@@ -72,16 +81,35 @@ class Weights:
 class Variable:
     """A declared data column: its symbol(s), its space and the data-file key it is read from."""
 
-    role: str  # "action", "observation" or "features" (a further stream: "observation")
+    role: str  # "action", "observation", "features" or "input" (a further stream:
+    # "observation")
     key: str
     space: Real | Discrete
     symbols: tuple[sp.Symbol, ...]
-    family: Family | None = None
+    family: Family | None = None  # for an input: the distribution `simulate` draws it from
+    source: Variable | None = None  # for a lag: the observation stream it lags
+    start: float = 0.0  # for a lag: the value before each sequence's first step
 
     @property
     def symbol(self):
         """The sympy symbol for a scalar column, a tuple of symbols for a vector."""
         return self.symbols[0] if self.space.dim is None else self.symbols
+
+
+def _check_draw(model: str, name: str, draw) -> None:
+    """An input's `draw` is a plain family whose parameters are all numbers."""
+    where = f"model {model!r}: model.input({name!r}, ..., draw=...)"
+    if not isinstance(draw, Family) or not draw.has_sampler():
+        raise ModelError(f"{where} takes a family with a sampler, such as "
+                         f"fd.Normal(loc=0, scale=1), got {draw!r}")
+    for key, value in draw.bindings.items():
+        entries = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+        try:
+            [float(v) for v in entries]
+        except (TypeError, ValueError):
+            raise ModelError(f"{where}: parameter {key!r} of {draw.name} must be a number "
+                             f"(the input does not depend on the state), got "
+                             f"{value!r}") from None
 
 
 @dataclass
@@ -115,6 +143,8 @@ class Model:
         self.state = sp.Symbol("s", real=True)
         self.variables: dict[str, Variable] = {}
         self.streams: list[Variable] = []  # observation streams after the first
+        self.inputs: list[Variable] = []  # per-step covariate columns (model.input)
+        self.lags: list[Variable] = []  # previous observations (model.lag)
         self.transition_family = None
         self.initial_distribution = Uniform()
         self.reward_spec = None  # sympy expression, "recorded" or None
@@ -159,9 +189,89 @@ class Model:
             raise ModelError(f"model {self.name!r}: features must be fd.Real(dim), got {space!r}")
         return self._declare("features", "features", space, name)
 
+    def input(self, name: str, space: Real | Discrete, draw: Family | None = None):
+        """Declare a per-step covariate column, read from the data key (or table column)
+        `name`; returns its sympy symbol (a tuple ``name0, name1, ...`` for ``Real(d)``).
+
+        Inputs are given, never modelled: they may appear in any family's parameter
+        expressions, with `fd.coef` coefficients (``p=fd.sigmoid(b0 + b1*u)``), and every
+        step inside a sequence needs a finite value.
+
+        Parameters
+        ----------
+        name
+            The symbol's name and the data key.
+        space
+            ``fd.Real()``, ``fd.Real(d)`` or ``fd.Discrete(n)``.
+        draw
+            A family with numeric parameters, such as ``fd.Normal(loc=0, scale=1)``, that
+            `fabdsl simulate` draws the input from, independently at every step (the data
+            of a fit always give the inputs). Without it, simulating this model is an error.
+        """
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ModelError(f"model {self.name!r}: model.input needs a name that is a Python "
+                             f"identifier, got {name!r}")
+        taken = [v.key for v in self.declared()] + \
+            [str(sym) for v in self.declared() for sym in v.symbols]
+        reserved = ("observations", "actions", "rewards", "lengths", "states", "features",
+                    "seed", "reward", "state", "x", "s", "c")
+        if name in taken or name in reserved:
+            raise ModelError(
+                f"model {self.name!r}: model.input({name!r}, ...) needs a name of its own; "
+                f"{name!r} is {'reserved' if name in reserved else 'already declared'}"
+            )
+        if draw is not None:
+            _check_draw(self.name, name, draw)
+        var = self._variable("input", name, space, name)
+        var.family = draw
+        self.inputs.append(var)
+        return var.symbol
+
+    def lag(self, symbol, start: float = 0.0):
+        """The previous observation of a stream, o_{t-1}, as a symbol for family parameter
+        expressions (an autoregressive observation: ``fd.Normal(loc=c + phi*lag, ...)``).
+
+        Parameters
+        ----------
+        symbol
+            A declared scalar observation symbol (the first stream or a further one).
+        start
+            The value taken for o_{-1} at each sequence's first step.
+
+        The lag is computed from the data (a missing o_{t-1} makes the step missing for
+        the families that use it) and generated step by step by `fabdsl simulate`.
+        """
+        stream = next((v for v in self.declared()
+                       if v.role == "observation" and v.space.dim is None
+                       and (symbol is v.symbol or symbol == v.symbol)), None)
+        if stream is None:
+            raise ModelError(
+                f"model {self.name!r}: model.lag({symbol!r}) needs a declared scalar "
+                f"observation symbol (model.observation(fd.Real()) returns one)")
+        try:
+            start = float(start)
+        except (TypeError, ValueError):
+            raise ModelError(f"model {self.name!r}: model.lag(..., start=...) must be a "
+                             f"number, got {start!r}") from None
+        if not np.isfinite(start):
+            raise ModelError(f"model {self.name!r}: model.lag(..., start={start}) must be "
+                             f"finite")
+        existing = next((v for v in self.lags if v.source is stream), None)
+        if existing is not None:
+            if existing.start != start:
+                raise ModelError(f"model {self.name!r}: the lag of {stream.symbol} is "
+                                 f"declared twice with different starts")
+            return existing.symbol
+        name = f"{stream.symbol}_lag"
+        var = self._variable("lag", f"{stream.key}@lag", stream.space, name)
+        var.source, var.start = stream, start
+        self.lags.append(var)
+        return var.symbol
+
     def declared(self) -> list[Variable]:
-        """Every declared data column: action, observation, features, further streams."""
-        return list(self.variables.values()) + list(self.streams)
+        """Every declared data column: action, observation, features, further streams,
+        inputs."""
+        return list(self.variables.values()) + list(self.streams) + list(self.inputs)
 
     def _declare(self, role, key, space, name):
         if role in self.variables:
@@ -223,21 +333,22 @@ class Model:
                 f"fd.Normal(...), fd.Mixture(...) or fd.LinearGaussian(...), got {family!r}"
             )
 
-    def transition(self, family: Tabular | NearestRank) -> None:
-        """Declare the transition family p(s_t | s_{t-1}, a_{t-1})."""
-        if not isinstance(family, (Tabular, NearestRank)):
+    def transition(self, family: Tabular | NearestRank | Softmax) -> None:
+        """Declare the transition family p(s_t | s_{t-1}, a_{t-1}[, inputs_t])."""
+        if not isinstance(family, (Tabular, NearestRank, Softmax, LogScore)):
             raise ModelError(
-                f"model {self.name!r}: the transition must be fd.Tabular(...) or "
-                f"fd.NearestRank(...), got {family!r}"
+                f"model {self.name!r}: the transition must be fd.Tabular(...), "
+                f"fd.NearestRank(...), fd.Softmax(...) or fd.LogScore(...), got {family!r}"
             )
         self.transition_family = family
 
-    def initial(self, distribution: Uniform | FixedInitial | Learned) -> None:
+    def initial(self, distribution: Uniform | FixedInitial | Learned | Stationary) -> None:
         """Declare the initial distribution p0 (default uniform)."""
-        if not isinstance(distribution, (Uniform, FixedInitial, Learned)):
+        if not isinstance(distribution, (Uniform, FixedInitial, Learned, Stationary)):
             raise ModelError(
                 f"model {self.name!r}: the initial distribution must be fd.Uniform(), "
-                f"fd.FixedInitial(probs) or fd.Learned(), got {distribution!r}"
+                f"fd.FixedInitial(probs), fd.Learned() or fd.Stationary(), got "
+                f"{distribution!r}"
             )
         self.initial_distribution = distribution
 
