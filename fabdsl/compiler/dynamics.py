@@ -85,6 +85,26 @@ def _canonical(ranks: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.nda
     return distinct.reshape(-1, K, K).astype(np.int64), out
 
 
+class PerStepCounts:
+    """Expected transition counts kept per step, (n T, K, K), for a transition whose
+    matrix changes with each step's inputs (`SoftmaxTransition`, `LogScoreTransition`):
+    their M-steps weigh each step's counts by that step's covariates. ``shape`` is the
+    data's (n, T)."""
+
+    shape: tuple[int, int]
+
+    def new_stats(self, K: int) -> np.ndarray:
+        n, T = self.shape
+        return np.zeros((n * T, K, K))
+
+    def accumulate_counts(self, stats, counts) -> None:
+        stats += counts
+
+    def accumulate(self, stats, t0, t1, xi) -> None:
+        n, T = self.shape
+        stats.reshape(n, T, *stats.shape[1:])[:, t0:t1] += xi
+
+
 class TabularTransition:
     """One row per from-state (and per discrete previous action with ``by_action``)."""
 

@@ -20,11 +20,11 @@ from scipy.optimize import minimize
 from ..errors import ModelError
 from ..language.dynamics import LogScore, s_next, s_prev
 from ..language.families import Coefficient
-from .dynamics import TINY, _rows
+from .dynamics import TINY, PerStepCounts, _rows
 from .symbolic import broadcast, lambdify
 
 
-class LogScoreTransition:
+class LogScoreTransition(PerStepCounts):
     """The hooks of a user-declared transition (see `fabdsl.compiler.dynamics`)."""
 
     distributable = False  # per-step statistics: parts of the data cannot be summed
@@ -126,16 +126,6 @@ class LogScoreTransition:
         rows[:, t0:t1] = True
         K = len(values)
         return np.exp(self._all(params, values, rows.reshape(-1))).reshape(n, t1 - t0, K, K)
-
-    def new_stats(self, K: int) -> np.ndarray:
-        return np.zeros((len(self.valid), K, K))
-
-    def accumulate_counts(self, stats, counts) -> None:
-        stats += counts
-
-    def accumulate(self, stats, t0, t1, xi) -> None:
-        n, T = self.shape
-        stats.reshape(n, T, *stats.shape[1:])[:, t0:t1] += xi
 
     # ---- the M-step ----------------------------------------------------------------------
     def mstep(self, stats, values) -> dict:

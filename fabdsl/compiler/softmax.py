@@ -17,13 +17,13 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..language.dynamics import Softmax
-from .dynamics import TINY, _rows
+from .dynamics import TINY, PerStepCounts, _rows
 from .symbolic import broadcast, lambdify
 
 BOUND = 50.0  # |w| at most: a separable from-state would otherwise run its logits to inf
 
 
-class SoftmaxTransition:
+class SoftmaxTransition(PerStepCounts):
     """The softmax transition's hooks for the engine (see `fabdsl.compiler.dynamics`)."""
 
     distributable = False  # per-step statistics: parts of the data cannot be summed
@@ -108,16 +108,6 @@ class SoftmaxTransition:
         Z = self.Z.reshape(n, T, self.P)[:, t0:t1].reshape(-1, self.P)
         K = params["coef"].shape[0]
         return np.exp(self._log_matrices(params["coef"], Z)).reshape(n, t1 - t0, K, K)
-
-    def new_stats(self, K: int) -> np.ndarray:
-        return np.zeros((len(self.Z), K, K))
-
-    def accumulate_counts(self, stats, counts) -> None:
-        stats += counts
-
-    def accumulate(self, stats, t0, t1, xi) -> None:
-        n, T = self.shape
-        stats.reshape(n, T, *stats.shape[1:])[:, t0:t1] += xi
 
     # ---- the M-step ------------------------------------------------------------------------
     def mstep(self, stats, values) -> dict:
