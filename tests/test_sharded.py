@@ -95,8 +95,11 @@ def test_sharded_fit_equals_local_fit(case):
     assert [m["move"] for m in moves] == [m["move"] for m in local_moves]
     assert state.wfic == pytest.approx(local.wfic, rel=1e-10)
     assert len(state.history) == len(local.history)
+    # the Student family's numerical M-step sums its objective over the shards in another
+    # order, and L-BFGS then agrees to its own tolerance, not to rounding: the occupancies
+    # follow the parameters (1.6e-9 relative seen on a fresh clone)
     _assert_same_params(state.params, local.params, 1e-8)
-    np.testing.assert_allclose(state.q.occupancy, local.q.occupancy, rtol=1e-9)
+    np.testing.assert_allclose(state.q.occupancy, local.q.occupancy, rtol=1e-8)
     assert sharded.log_likelihood(state) == pytest.approx(
         Engine(model.bind(data), opts).log_likelihood(local), rel=1e-10)
 
