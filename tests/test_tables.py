@@ -260,3 +260,20 @@ def test_sequence_ids_of_mixed_types_are_grouped():
     data = fd.load_data(df, model, sequence="id")
     rows = sorted(data.observations[..., 0].tolist())
     assert rows == [[1.0, 3.0], [2.0, 4.0]]
+
+
+def test_a_propensity_column_is_read_and_checked_as_the_npz_key(synthetic, tmp_path):
+    """Off-policy evaluation reads the logger's propensities from a `propensity` column,
+    validated by the rules of the .npz key (a value of 0 names its sequence id and row)."""
+    _, arrays, df = synthetic
+    model = fd.load_model(SYNTHETIC)
+    df = df.assign(propensity=0.5 + 0.1 * df["time"] / df["time"].max())
+    data = fd.load_data(df, model, sequence="trial", order="time")
+    table = df.sort_values(["trial", "time"])
+    for i, sid in enumerate(("u", "v", "w", "x", "y")):
+        got = data.propensities[i, : data.lengths[i]]
+        np.testing.assert_array_equal(got, table[table["trial"] == sid]["propensity"])
+    bad = df.assign(propensity=df["propensity"].where(df.index != 3, 0.0))
+    with pytest.raises(DataError,
+                       match=r"column 'propensity' is not positive.*sequence 'v'.*table row 3"):
+        fd.load_data(bad, model, sequence="trial", order="time")

@@ -23,6 +23,8 @@ PARQUET_SUFFIXES = (".parquet", ".pq")
 TABLE_SUFFIXES = CSV_SUFFIXES + PARQUET_SUFFIXES
 REWARD_COLUMNS = ("reward", "rewards")
 STATE_COLUMNS = ("state", "states")
+# the logger's probability (or density) of each logged action, for off-policy evaluation
+PROPENSITY_COLUMNS = ("propensity", "propensities")
 EXTRA = "pip install 'fabdsl[tables]'"
 
 
@@ -182,7 +184,8 @@ def arrays_from_table(df, decl, sequence: str | None, order: str | None,
                           for c in wanted[var.key]], axis=-1)
         block = _pad(block, seq_codes, steps, (n, T))
         arrays[var.key] = block[..., 0] if var.space.dim is None else block
-    for key, names in (("rewards", REWARD_COLUMNS), ("states", STATE_COLUMNS)):
+    for key, names in (("rewards", REWARD_COLUMNS), ("states", STATE_COLUMNS),
+                       ("propensities", PROPENSITY_COLUMNS)):
         col = next((c for c in names if c in columns), None)
         if col is not None:
             label.columns[key] = [col]
@@ -190,7 +193,7 @@ def arrays_from_table(df, decl, sequence: str | None, order: str | None,
                                (n, T))
     arrays["lengths"] = lengths.astype(np.int64)
     used = {c for cols in wanted.values() for c in cols} | set(REWARD_COLUMNS) | \
-        set(STATE_COLUMNS) | {sequence, order}
+        set(STATE_COLUMNS) | set(PROPENSITY_COLUMNS) | {sequence, order}
     return Table(arrays, categories, label, [c for c in columns if c not in used])
 
 
