@@ -52,15 +52,15 @@ def _workers_of(token: str) -> list[int]:
 
 
 def _interrupt_fit(tmp_path, delay, *extra) -> tuple[int, str, Path]:
-    """A fit interrupted `delay` seconds after its start. With --tol 0 every path runs all
-    its iterations, so a late signal still finds the fit running: on an idle machine the
-    default fit ended within 4 s, and a signal during the interpreter's exit (its handlers
-    Python's defaults again) killed it with no message."""
+    """A fit interrupted `delay` seconds after its start. Forty restarts keep the fit
+    running well past the latest signal: with three, an idle machine with warm caches
+    finished within 4 s, and a signal during the interpreter's exit (its handlers Python's
+    defaults again) killed it with no message (exit code -2)."""
     out = tmp_path / f"result-{delay:.2f}.json"
     out.write_text("the previous result\n")
     proc = subprocess.Popen(
         [sys.executable, "-m", "fabdsl", "fit", MODEL, DATA, "--out", str(out), "--quiet",
-         "--restarts", "3", "--tol", "0", "--max-iter", "100000", *extra], cwd=ROOT,
+         "--restarts", "40", *extra], cwd=ROOT,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
