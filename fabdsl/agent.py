@@ -200,6 +200,18 @@ class AgentBatch:
         self._last_action = None
         self._last_observation = None
 
+    def resume(self, belief: np.ndarray, last_observation: np.ndarray,
+               last_action: np.ndarray | None = None) -> None:
+        """Continue episodes mid-way, as if each agent had seen a prefix: its filtered
+        belief (n, K) after its last observation (n, width), and the action it then took
+        (n, width) if it has acted since (the next update moves the state with it).
+
+        Off-policy evaluation starts rollouts at logged steps this way."""
+        self._belief = np.asarray(belief, dtype=float).copy()
+        self._last_observation = np.asarray(last_observation, dtype=float)
+        self._last_action = None if last_action is None else \
+            np.asarray(last_action, dtype=float).reshape(self.n_agents, -1)
+
     # ---- the model's pieces, vectorised over agents -------------------------------------
     def observation_log_density(self, observations: np.ndarray) -> np.ndarray:
         """log p_o(o | k) as (n, K) for observations (n, width); 0 where an observation is

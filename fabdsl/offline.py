@@ -433,18 +433,16 @@ def rollout_q_v(result, behaviour, dataset, state_filter: np.ndarray, agent_beli
     for first in ("logged", "agent"):
         env = _environment(behaviour, N, np.random.default_rng(env_seed))
         agents = AgentBatch(result, None, N, rng)
-        # start the environment and the agents mid-episode, at the logged step: the
-        # attributes their own reset() would set, from the logged prefix instead
+        # start the environment mid-episode, at the logged step: what its own reset()
+        # would set, from the logged prefix instead
         env.state = _categorical(env.rng.random(N), state_filter[ii, tt][rep])
         env.observation = dataset.observations[ii, tt][rep]
-        # the agent has seen the logged prefix: its belief is the filter there
-        agents._belief = agent_belief[ii, tt][rep]
-        agents._last_observation = env.observation
-        if first == "logged":
+        if first == "logged":  # the agent has seen the prefix and took the logged action
             a = dataset.actions[ii, tt][rep]
-            agents._last_action = a  # the agent's next update moves the state with it
+            agents.resume(agent_belief[ii, tt][rep], env.observation, a)
             a = a[:, 0] if a.shape[1] == 1 else a
-        else:
+        else:  # the agent has seen the prefix and chooses its own action
+            agents.resume(agent_belief[ii, tt][rep], env.observation)
             a = agents.choose()
         obs, r = env.step(a)
         g = r.copy()

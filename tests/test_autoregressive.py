@@ -12,11 +12,10 @@ import json
 import numpy as np
 import pytest
 from scipy import stats
-from test_monotonic import assert_non_decreasing, wfic_trace
+from test_monotonic import assert_rising_path, fic_path
 
 import fabdsl as fd
 from fabdsl.compiler.model import compile_model
-from fabdsl.engine.fabps import Engine, FitOptions
 from fabdsl.errors import ModelError
 from fabdsl.io.data import dataset_from_arrays
 from fabdsl.io.params import params_from_json
@@ -100,14 +99,9 @@ def test_ar_hmm_recovers_both_regimes():
 
 def test_the_criterion_never_decreases_with_a_lag():
     cm = fd.load_model("models/ar_hmm.py")
-    data = dataset_from_arrays(cm, fd.simulate(cm, TRUTH, n=5, T=40, seed=5))
-    engine = Engine(cm.bind(data), FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0,
-                                              seed=0))
-    state = engine.iterate(engine.start(np.random.default_rng(0)), 15)
-    trace = wfic_trace(state)
-    assert state.K == 4 and len(trace) == 15
-    assert_non_decreasing(trace)
-    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+    state = fic_path(cm, fd.simulate(cm, TRUTH, n=5, T=40, seed=5), 15)
+    assert state.K == 4
+    assert_rising_path(state, 15)
 
 
 def test_mistakes_are_named():

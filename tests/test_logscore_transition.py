@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 from scipy import optimize, stats
 from scipy.special import log_softmax
-from test_monotonic import assert_non_decreasing, wfic_trace
+from test_monotonic import assert_rising_path, fic_path
 
 import fabdsl as fd
-from fabdsl.engine.fabps import Engine, FitOptions
 from fabdsl.errors import ModelError
 from fabdsl.io.data import dataset_from_arrays
 from fabdsl.io.params import params_from_json
@@ -99,14 +98,9 @@ def test_the_sharpness_is_recovered():
 
 def test_the_criterion_never_decreases_with_a_log_score_transition():
     cm = fd.load_model("models/distance_transition.py")
-    data = dataset_from_arrays(cm, fd.simulate(cm, TRUTH, n=10, T=30, seed=2))
-    engine = Engine(cm.bind(data), FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0,
-                                              seed=0))
-    state = engine.iterate(engine.start(np.random.default_rng(0)), 20)
-    trace = wfic_trace(state)
-    assert state.K == 4 and len(trace) == 20
-    assert_non_decreasing(trace)
-    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+    state = fic_path(cm, fd.simulate(cm, TRUTH, n=10, T=30, seed=2), 20)
+    assert state.K == 4
+    assert_rising_path(state, 20)
 
 
 @pytest.mark.parametrize("score, message", [

@@ -93,6 +93,22 @@ def assert_non_decreasing(trace, rel=1e-9):
     )
 
 
+def fic_path(model, arrays, iterations: int):
+    """`iterations` FIC iterations of `model` on `arrays` at a fixed state set (no
+    shrinkage, no early stop) from a seeded start: the path the monotonicity tests read."""
+    engine = Engine(model.bind(dataset_from_arrays(model, arrays)),
+                    FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0, seed=0))
+    return engine.iterate(engine.start(np.random.default_rng(0)), iterations)
+
+
+def assert_rising_path(state, iterations: int):
+    """The path ran all its iterations, never lowered the criterion, and raised it."""
+    trace = wfic_trace(state)
+    assert len(trace) == iterations
+    assert_non_decreasing(trace)
+    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+
+
 CONFIGS = [
     # (reward, criterion, transition, free observation scale, learned initial, init)
     ("recorded", "wfic", "nearest", False, False, "kmeans"),

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_agent import nearest_rank_matrix
 
 import fabdsl as fd
 from fabdsl import offline
@@ -43,17 +44,6 @@ def as_result(model, params: dict):
 
 def normal_pdf(x, loc, scale):
     return np.exp(-0.5 * ((x - loc) / scale) ** 2) / (scale * np.sqrt(2 * np.pi))
-
-
-def nearest_rank_matrix(values, action, lam):
-    K = len(values)
-    P = np.zeros((K, K))
-    for kp in range(K):
-        target = values[kp] + action
-        order = sorted(range(K), key=lambda k: (abs(values[k] - target), values[k]))
-        for rank, k in enumerate(order):
-            P[kp, k] = lam[rank]
-    return P
 
 
 def paper_params(policies):

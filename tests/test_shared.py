@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 from scipy import optimize, stats
-from test_monotonic import assert_non_decreasing, wfic_trace
+from test_monotonic import assert_rising_path, fic_path
 
 import fabdsl as fd
 from fabdsl.compiler.model import compile_model
@@ -101,13 +101,9 @@ def test_the_criterion_never_decreases_with_a_shared_parameter():
     rng = np.random.default_rng(3)
     obs = np.where(rng.random((8, 40)) < 0.5, rng.normal(-1, 0.7, (8, 40)),
                    rng.normal(1.5, 0.7, (8, 40)))
-    engine = Engine(cm.bind(dataset_from_arrays(cm, {"observations": obs})),
-                    FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0, seed=0))
-    state = engine.iterate(engine.start(np.random.default_rng(0)), 25)
-    trace = wfic_trace(state)
-    assert state.K == 4 and len(trace) == 25
-    assert_non_decreasing(trace)
-    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+    state = fic_path(cm, {"observations": obs}, 25)
+    assert state.K == 4
+    assert_rising_path(state, 25)
     scale = state.params["emissions"][0]["scale"]
     assert np.all(scale == scale[0])
 

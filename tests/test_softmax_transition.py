@@ -15,12 +15,11 @@ import numpy as np
 import pytest
 from scipy import optimize, stats
 from scipy.special import log_softmax
-from test_monotonic import assert_non_decreasing, wfic_trace
+from test_monotonic import assert_rising_path, fic_path
 
 import fabdsl as fd
 from fabdsl.compiler.family import K_SYMBOL
 from fabdsl.compiler.model import compile_model
-from fabdsl.engine.fabps import Engine, FitOptions
 from fabdsl.errors import FabdslError, ModelError
 from fabdsl.io.data import dataset_from_arrays
 from fabdsl.io.params import params_from_json
@@ -156,14 +155,9 @@ def test_iohmm_recovers_two_states_and_the_coefficients():
 
 def test_the_criterion_never_decreases_with_a_softmax_transition():
     cm = fd.load_model("models/iohmm.py")
-    data = dataset_from_arrays(cm, fd.simulate(cm, TRUTH, n=8, T=60, seed=3))
-    engine = Engine(cm.bind(data), FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0,
-                                              seed=0))
-    state = engine.iterate(engine.start(np.random.default_rng(0)), 25)
-    trace = wfic_trace(state)
-    assert state.K == 4 and len(trace) == 25
-    assert_non_decreasing(trace)
-    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+    state = fic_path(cm, fd.simulate(cm, TRUTH, n=8, T=60, seed=3), 25)
+    assert state.K == 4
+    assert_rising_path(state, 25)
 
 
 def test_mistakes_are_named():

@@ -12,14 +12,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_monotonic import assert_non_decreasing, wfic_trace
+from test_monotonic import assert_rising_path, fic_path
 
 import fabdsl as fd
 from fabdsl.compiler.dynamics import stationary_vector
 from fabdsl.compiler.model import compile_model
-from fabdsl.engine.fabps import Engine, FitOptions
 from fabdsl.errors import ModelError
-from fabdsl.io.data import dataset_from_arrays
 
 TRUTH = json.load(open("examples/stationary_hmm.truth.json"))
 
@@ -62,14 +60,9 @@ def test_the_fitted_initial_is_the_stationary_vector_of_the_fitted_transition():
 
 def test_the_criterion_never_decreases_with_a_stationary_start():
     cm = fd.load_model("models/stationary_hmm.py")
-    data = dataset_from_arrays(cm, fd.simulate(cm, TRUTH, n=30, T=12, seed=4))
-    engine = Engine(cm.bind(data), FitOptions(criterion="fic", shrink_threshold=0.0, tol=0.0,
-                                              seed=0))
-    state = engine.iterate(engine.start(np.random.default_rng(0)), 30)
-    trace = wfic_trace(state)
-    assert state.K == 4 and len(trace) == 30
-    assert_non_decreasing(trace)
-    assert trace[-1] - trace[0] > 1e-6 * abs(trace[0])
+    state = fic_path(cm, fd.simulate(cm, TRUTH, n=30, T=12, seed=4), 30)
+    assert state.K == 4
+    assert_rising_path(state, 30)
     A = state.params["transition"]["probs"][0]
     np.testing.assert_allclose(state.params["initial"]["probs"], eigen_stationary(A),
                                atol=1e-8)

@@ -85,13 +85,50 @@ def _canonical(ranks: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.nda
     return distinct.reshape(-1, K, K).astype(np.int64), out
 
 
-class PerStepCounts:
-    """Expected transition counts kept per step, (n T, K, K), for a transition whose
-    matrix changes with each step's inputs (`SoftmaxTransition`, `LogScoreTransition`):
-    their M-steps weigh each step's counts by that step's covariates. ``shape`` is the
-    data's (n, T)."""
+class InputDrivenTransition:
+    """What transitions whose matrix changes with each step's inputs and previous action
+    share (`SoftmaxTransition`, `LogScoreTransition`): expected counts kept per step,
+    (n T, K, K), which their M-steps weigh by each step's covariates, and the covariate
+    columns of a simulated step. ``shape`` is the data's (n, T); ``action_symbols``,
+    ``inputs`` (declared input variables) and ``where`` come from the subclass."""
 
     shape: tuple[int, int]
+
+    def data_columns(self, data) -> list[np.ndarray]:
+        """The covariates of every step of `data`, one (n, T) column per symbol: the
+        previous action's (0 at a sequence's first step), then each input's at the step
+        entered. Also sets the step bookkeeping (`shape`, `valid`, `index`,
+        `departures`)."""
+        n, T = data.lengths.shape[0], data.max_length
+        prev = np.zeros((n, T, len(self.action_symbols)))
+        if self.action_symbols:
+            prev[:, 1:] = data.actions[:, :-1]
+        cols = [prev[..., j] for j in range(prev.shape[-1])]
+        for var in self.inputs:
+            if var.key not in data.inputs:
+                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
+            cols += [data.inputs[var.key][..., j] for j in range(var.space.width)]
+        t = np.arange(T)
+        self.valid = ((t[None, :] >= 1) & (t[None, :] < data.lengths[:, None])).reshape(-1)
+        self.index = np.arange(n * T, dtype=np.int64).reshape(n, T)
+        self.shape = (n, T)
+        self.departures = float(self.valid.sum())
+        return cols
+
+    def step_columns(self, prev_action, inputs=None) -> list[np.ndarray]:
+        """The covariates of n simulated rows, one (n,) column per symbol: the previous
+        action's, then each input's at the step entered (`inputs`: key -> (n, width))."""
+        n = len(prev_action)
+        cols = [prev_action[:, j] for j in range(len(self.action_symbols))]
+        for var in self.inputs:
+            if inputs is None or var.key not in inputs:
+                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
+            got = np.asarray(inputs[var.key], dtype=float).reshape(n, -1)
+            cols += [got[:, j] for j in range(var.space.width)]
+        return cols
+
+    def step_probs(self, params, values, prev_state, prev_action, inputs=None) -> np.ndarray:
+        return _rows(self.step_matrices(params, values, prev_action, inputs), prev_state)
 
     def new_stats(self, K: int) -> np.ndarray:
         n, T = self.shape

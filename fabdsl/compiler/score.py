@@ -20,11 +20,11 @@ from scipy.optimize import minimize
 from ..errors import ModelError
 from ..language.dynamics import LogScore, s_next, s_prev
 from ..language.families import Coefficient
-from .dynamics import TINY, PerStepCounts, _rows
+from .dynamics import TINY, InputDrivenTransition
 from .symbolic import broadcast, lambdify
 
 
-class LogScoreTransition(PerStepCounts):
+class LogScoreTransition(InputDrivenTransition):
     """The hooks of a user-declared transition (see `fabdsl.compiler.dynamics`)."""
 
     distributable = False  # per-step statistics: parts of the data cannot be summed
@@ -65,22 +65,7 @@ class LogScoreTransition(PerStepCounts):
 
     def _bind(self, data):
         """The covariate columns of every step, flattened (row i T + t: the step entered)."""
-        n, T = data.lengths.shape[0], data.max_length
-        cols = []
-        for j in range(len(self.action_symbols)):
-            prev = np.zeros((n, T))
-            prev[:, 1:] = data.actions[:, :-1, j]
-            cols.append(prev.reshape(-1))
-        for var in self.inputs:
-            if var.key not in data.inputs:
-                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
-            cols += [data.inputs[var.key][..., j].reshape(-1) for j in range(var.space.width)]
-        self.cols = cols
-        t = np.arange(T)
-        self.valid = ((t[None, :] >= 1) & (t[None, :] < data.lengths[:, None])).reshape(-1)
-        self.index = np.arange(n * T, dtype=np.int64).reshape(n, T)
-        self.shape = (n, T)
-        self.departures = float(self.valid.sum())
+        self.cols = [c.reshape(-1) for c in self.data_columns(data)]
 
     def describe(self) -> str:
         return self.spec.describe()
@@ -186,16 +171,8 @@ class LogScoreTransition(PerStepCounts):
     # ---- simulation ------------------------------------------------------------------------
     def step_matrices(self, params, values, prev_action, inputs=None) -> np.ndarray:
         n = len(prev_action)
-        cols = [prev_action[:, j] for j in range(len(self.action_symbols))]
-        for var in self.inputs:
-            if inputs is None or var.key not in inputs:
-                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
-            got = np.asarray(inputs[var.key], dtype=float).reshape(n, -1)
-            cols += [got[:, j] for j in range(var.space.width)]
+        cols = self.step_columns(prev_action, inputs)
         return np.exp(self._log_matrices(params["coef"], values, cols, n))
-
-    def step_probs(self, params, values, prev_state, prev_action, inputs=None) -> np.ndarray:
-        return _rows(self.step_matrices(params, values, prev_action, inputs), prev_state)
 
     # ---- JSON --------------------------------------------------------------------------------
     def to_json(self, params) -> dict:

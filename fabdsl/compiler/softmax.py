@@ -17,13 +17,13 @@ import sympy as sp
 
 from ..errors import ModelError
 from ..language.dynamics import Softmax
-from .dynamics import TINY, PerStepCounts, _rows
+from .dynamics import TINY, InputDrivenTransition
 from .symbolic import broadcast, lambdify
 
 BOUND = 50.0  # |w| at most: a separable from-state would otherwise run its logits to inf
 
 
-class SoftmaxTransition(PerStepCounts):
+class SoftmaxTransition(InputDrivenTransition):
     """The softmax transition's hooks for the engine (see `fabdsl.compiler.dynamics`)."""
 
     distributable = False  # per-step statistics: parts of the data cannot be summed
@@ -55,21 +55,9 @@ class SoftmaxTransition(PerStepCounts):
 
     def _bind(self, data):
         """Z (n T, P) of every step (row i T + t: the step entered), the valid steps."""
-        n, T = data.lengths.shape[0], data.max_length
-        prev = np.zeros((n, T, len(self.action_symbols)))
-        if self.action_symbols:
-            prev[:, 1:] = data.actions[:, :-1]
-        cols = [prev[..., j] for j in range(prev.shape[-1])]
-        for var in self.inputs:
-            if var.key not in data.inputs:
-                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
-            cols += [data.inputs[var.key][..., j] for j in range(var.space.width)]
+        cols = self.data_columns(data)
+        n, T = self.shape
         self.Z = self._features(cols, (n, T)).reshape(n * T, self.P)
-        t = np.arange(T)
-        self.valid = ((t[None, :] >= 1) & (t[None, :] < data.lengths[:, None])).reshape(-1)
-        self.index = np.arange(n * T, dtype=np.int64).reshape(n, T)
-        self.shape = (n, T)
-        self.departures = float(self.valid.sum())
 
     def _features(self, cols, shape) -> np.ndarray:
         with np.errstate(all="ignore"):
@@ -197,17 +185,9 @@ class SoftmaxTransition(PerStepCounts):
         """(n, K', K) for each row's previous action (n, width) and inputs at the step
         entered (`inputs`: key -> (n, width))."""
         n = len(prev_action)
-        cols = [prev_action[:, j] for j in range(len(self.action_symbols))]
-        for var in self.inputs:
-            if inputs is None or var.key not in inputs:
-                raise ModelError(f"{self.where}: the transition needs the input {var.key!r}")
-            got = np.asarray(inputs[var.key], dtype=float).reshape(n, -1)
-            cols += [got[:, j] for j in range(var.space.width)]
+        cols = self.step_columns(prev_action, inputs)
         Z = self._features(cols, (n,))
         return np.exp(self._log_matrices(params["coef"], Z))
-
-    def step_probs(self, params, values, prev_state, prev_action, inputs=None) -> np.ndarray:
-        return _rows(self.step_matrices(params, values, prev_action, inputs), prev_state)
 
     # ---- JSON ----------------------------------------------------------------------------------
     def to_json(self, params) -> dict:
