@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import stats as sps
 
 from .api import load_model
 from .compiler.linear import CompiledLinearGaussian
@@ -512,6 +511,8 @@ def _summarise(returns, n_steps, discount, seed, agent, environment) -> Evaluati
     mean = float(np.mean(returns))
     if n > 1:
         se = float(np.std(returns, ddof=1) / np.sqrt(n))
+        from scipy import stats as sps  # 0.3 s to import: only for the interval
+
         half = float(sps.t.ppf(0.975, n - 1)) * se
     else:  # one agent: no spread to estimate
         se = half = math.nan

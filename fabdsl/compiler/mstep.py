@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 import sympy as sp
-from scipy.optimize import minimize
 
 from ..language.constraints import simplex
 from ..reductions import column_sums
@@ -224,6 +223,8 @@ class NumericalMStep:
         def objective(u):
             return self._state_objective(reduce, k, total, u)
 
+        from scipy.optimize import minimize  # 0.3 s to import: only where it is used
+
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
@@ -298,6 +299,8 @@ class JointNumericalMStep(NumericalMStep):
                 grad[j * n_own : (j + 1) * n_own] = gk[own]
                 grad[len(active) * n_own :] += gk[tied]
             return f, grad
+
+        from scipy.optimize import minimize
 
         res = minimize(objective, x0, jac=True, method="L-BFGS-B",
                        options={"maxiter": 1000, "ftol": 1e-15, "gtol": 1e-10})

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 import sympy as sp
-from scipy.optimize import minimize
 
 from ..errors import ModelError
 from ..language.dynamics import LogScore, s_next, s_prev
@@ -143,6 +142,8 @@ class LogScoreTransition(InputDrivenTransition):
             return f, np.nan_to_num(out)
 
         start = np.zeros(self.P) if self._warm is None else self._warm
+        from scipy.optimize import minimize  # 0.3 s to import: only where it is used
+
         res = minimize(objective, start, jac=True, method="L-BFGS-B",
                        options={"maxiter": 1000, "ftol": 1e-15, "gtol": 1e-10})
         self._warm = res.x.copy()

@@ -11,7 +11,6 @@ centres, the cluster-to-state scores) combined from the parts' sums.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 SUBSAMPLE = 5000  # steps the k-means centres are found on
 SPREAD_SHARE = 0.99  # the cluster indicator's share of q(0) in a "spread" start
@@ -157,6 +156,8 @@ def cluster_order(problem, states, centres, scores: np.ndarray | None) -> np.nda
     values = problem.values[states]
     if scores is None:
         return np.argsort(centres[:, 0])[np.argsort(np.argsort(values))]
+    from scipy.optimize import linear_sum_assignment  # 0.3 s to import: only here
+
     clusters, assigned = linear_sum_assignment(-scores)
     order = np.empty(len(values), dtype=int)
     order[assigned] = clusters

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 from ..errors import DataError
 
 
 def reward_to_go(rewards: np.ndarray, mask: np.ndarray, discount: float) -> np.ndarray:
     """Q[i, t] = sum_{j >= t} discount**(j - t) * rewards[i, j] within each sequence."""
+    # imported here: scipy.signal takes 0.5 s to import, which a fit without reward
+    # weights (an HMM) should not pay before its first iteration
+    from scipy.signal import lfilter
+
     r = np.where(mask, rewards, 0.0)
     # A first-order recursive filter run backwards in time; padding (zero reward) comes
     # first in reversed order, so it adds nothing.

@@ -1,0 +1,32 @@
+"""What a fit imports: scipy's optimiser and signal packages only where they are used.
+
+A fresh process spent 0.3 s importing scipy.optimize and 0.5 s importing scipy.signal
+(2026-12-19), most of a second `fabdsl fit`'s time before its first iteration; a fit with
+closed-form M-steps and no reward weights needs neither.
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+CODE = """
+import sys
+import numpy as np
+import fabdsl as fd
+model = fd.load_model({model!r})
+x = np.random.default_rng(0).normal(size=(4, 30))
+fd.fit(model, {{"observations": x}}, restarts=1, max_iter=2, kernel="numpy")
+print(" ".join(m for m in ("scipy.optimize", "scipy.signal") if m in sys.modules))
+"""
+
+
+def imported(model: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", CODE.format(model=model)],
+                         capture_output=True, text=True, check=True, cwd=ROOT)
+    return set(out.stdout.split())
+
+
+def test_a_closed_form_hmm_fit_imports_neither():
+    assert imported(str(ROOT / "models" / "gaussian_hmm.py")) == set()
