@@ -341,9 +341,10 @@ def engine_runner(x: np.ndarray, lengths: np.ndarray, params: dict,
         t0 = time.perf_counter()
         logs = engine.estep_logs(states, start)
         log_z = engine.estep(states, start, logs, w, q0, penalise=False).log_z
-        del logs  # the E-step's arrays are not the iteration's
         t1 = time.perf_counter()
-        after = engine.iterate(PathState(states, start, q0), 1)
+        # as in a fit, the iteration starts from the log-densities the previous one left
+        # (each iteration evaluates them once, at its new parameters, for the next E-step)
+        after = engine.iterate(PathState(states, start, q0, logs), 1)
         t2 = time.perf_counter()
         p = after.params
         new = {"p0": p["initial"]["probs"], "A": p["transition"]["probs"][0],

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import FabdslWarning
 from . import init
+from .allocator import keep_freed_memory
 from .backend import EStep, Posterior, Weights, local_backend
 from .criterion import PenaltyTerm, fab_scales, penalty_from, shortfall, unsupported
 from .options import CRITERIA, INITS, KERNELS, FitOptions
@@ -51,6 +52,7 @@ class Engine:
     in this process)."""
 
     def __init__(self, problem: Problem, options: FitOptions, progress=None, backend=None):
+        keep_freed_memory()  # numpy's temporaries reuse memory (engine/allocator.py)
         self.p = problem
         self.opt = options
         self.progress = progress
