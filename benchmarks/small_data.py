@@ -6,6 +6,10 @@ and the paper's POMDP (`models/paper_synthetic.py`), all with K* = 3, at n·T fr
 
 * fabdsl FIC (``criterion="fic"``, from K = 6, delete moves);
 * fabdsl BIC (``criterion="bic"``: maximum-likelihood EM at each K = 1..6);
+* with ``--value-sets`` (the POMDP only), fabdsl's BIC over FIC's own model space: the
+  POMDP's states carry values, FIC's delete moves keep any subset of 1..6, while the BIC
+  grid fits the values 1..K only; this fits every non-empty subset by maximum likelihood
+  (63 fits) and keeps the best BIC;
 * hmmlearn's BIC (HMMs only): `GaussianHMM` / `PoissonHMM` at each K = 1..6, its EM
   started from uniform start and transition probabilities (its default Dirichlet starts
   fall into local optima, issue 16), emission starts from its k-means, best of the
@@ -100,6 +104,33 @@ def state_floor(compiled, K: int) -> float:
     return max(float(support_floor(D)), 1e-12)
 
 
+def bic_over_value_sets(kind: str, data: dict, restarts: int, seed: int) -> dict:
+    """BIC maximised over every non-empty subset of the state values 1..K_MAX: the model
+    space of FIC's search (survivors keep their values), each subset an ML fit."""
+    import copy
+    import itertools
+    import runpy
+
+    import fabdsl as fd
+    from fabdsl.baselines import n_parameters
+
+    declared = runpy.run_path(str(MODELS[kind]))["model"]
+    best = {"bic": -np.inf}
+    for K in range(1, K_MAX + 1):
+        for values in itertools.combinations(range(1, K_MAX + 1), K):
+            decl = copy.copy(declared)
+            decl.states = fd.States(max=K, values=tuple(float(v) for v in values))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = fd.fit(fd.load_model(decl), data, criterion="ml", restarts=restarts,
+                             seed=seed)
+            D = n_parameters(res.model, res.states, res.params)
+            bic = res.train_log_likelihood - 0.5 * D * np.log(res.data_info["n_steps"])
+            if bic > best["bic"]:
+                best = {"K": K, "values": list(values), "bic": float(bic)}
+    return best
+
+
 def hmmlearn_bic(kind: str, data: dict, restarts: int, seed: int) -> dict:
     """hmmlearn's BIC over K = 1..6, EM from uniform start and transition probabilities."""
     from hmmlearn import hmm
@@ -131,7 +162,7 @@ def hmmlearn_bic(kind: str, data: dict, restarts: int, seed: int) -> dict:
     return {"K": best_k}
 
 
-def run_cell(kind: str, nT: int, seed: int, restarts: int) -> dict:
+def run_cell(kind: str, nT: int, seed: int, restarts: int, value_sets: bool = False) -> dict:
     data = simulate(kind, nT, seed)
     t0 = time.perf_counter()
     out = {"model": kind, "nT": nT, "seed": seed,
@@ -139,21 +170,26 @@ def run_cell(kind: str, nT: int, seed: int, restarts: int) -> dict:
            "bic": fabdsl_fit(kind, data, "bic", restarts, seed)}
     if kind != "pomdp":
         out["hmmlearn"] = hmmlearn_bic(kind, data, restarts, seed)
+    elif value_sets:
+        out["bic_sets"] = bic_over_value_sets(kind, data, restarts, seed)
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
 def table(rows: list[dict], sizes: list[int], datasets: int) -> str:
     """Markdown: correct K out of `datasets` per method and cell, with the K selected."""
-    lines = ["| model | n·T | fabdsl FIC | fabdsl BIC | hmmlearn BIC | BIC prefers FIC's model |",
-             "|---|---|---|---|---|---|"]
+    sets = any("bic_sets" in r for r in rows)
+    methods = ("fic", "bic", "hmmlearn") + (("bic_sets",) if sets else ())
+    lines = ["| model | n·T | fabdsl FIC | fabdsl BIC | hmmlearn BIC | "
+             + ("BIC over value sets | " if sets else "") + "BIC prefers FIC's model |",
+             "|---|---|---|---|---|---|" + ("---|" if sets else "")]
     for kind in MODELS:
         for nT in sizes:
             cell = [r for r in rows if r["model"] == kind and r["nT"] == nT]
             if not cell:
                 continue
             parts = []
-            for method in ("fic", "bic", "hmmlearn"):
+            for method in methods:
                 if method not in cell[0]:
                     parts.append("—")
                     continue
@@ -179,15 +215,19 @@ def main(argv=None) -> int:
                     help="data sets first-seed .. datasets - 1 (to finish a run in pieces)")
     ap.add_argument("--restarts", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--value-sets", action="store_true",
+                    help="POMDP: also BIC over every subset of the state values (63 fits)")
     ap.add_argument("--out", type=Path, default=None,
                     help="append every data set's record (JSON lines)")
     args = ap.parse_args(argv)
     # data set by data set over all cells, so that an interrupted run covers every cell
-    cells = [(kind, nT, seed, args.restarts) for seed in range(args.first_seed, args.datasets)
+    cells = [(kind, nT, seed, args.restarts, args.value_sets)
+             for seed in range(args.first_seed, args.datasets)
              for nT in args.sizes for kind in args.models]
     t0 = time.perf_counter()
     def report(row):  # one line per data set on stderr, as it finishes
-        picks = ", ".join(f"{m} K={row[m]['K']}" for m in ("fic", "bic", "hmmlearn") if m in row)
+        picks = ", ".join(f"{m} K={row[m]['K']}" for m in ("fic", "bic", "hmmlearn", "bic_sets")
+                          if m in row)
         print(f"{row['model']} n·T={row['nT']} seed {row['seed']}: {picks} "
               f"({row['seconds']:.0f} s)", file=sys.stderr, flush=True)
         if args.out:  # one JSON line per data set
