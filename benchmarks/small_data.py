@@ -213,7 +213,7 @@ def main(argv=None) -> int:
     ap.add_argument("--datasets", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0,
                     help="data sets first-seed .. datasets - 1 (to finish a run in pieces)")
-    ap.add_argument("--restarts", type=int, default=2)
+    ap.add_argument("--restarts", type=int, default=3)  # fd.fit's
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--value-sets", action="store_true",
                     help="POMDP: also BIC over every subset of the state values (63 fits)")

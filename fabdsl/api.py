@@ -158,8 +158,9 @@ def fit(model, data, *, criterion: str = "wfic", max_states: int | None = None,
         The other fields of `fabdsl.engine.options.FitOptions`: ``merge``, ``init``
         (``auto``, ``kmeans``, ``random``), ``jobs`` (processes), ``kernel`` (``auto``,
         ``compiled``, ``numpy``, ``fused``), ``shrink_threshold``, ``screen_iter``,
-        ``finalists``, ``search_tol``; and the baselines' ``k_range``, ``j_range``,
-        ``folds``. An unknown name is a `FabdslError` listing the known ones.
+        ``finalists``, ``screen_min_steps``, ``search_tol``; and the baselines'
+        ``k_range``, ``j_range``, ``folds``. An unknown name is a `FabdslError` listing the
+        known ones.
 
     Returns
     -------

@@ -97,7 +97,7 @@ class FABPS(ModelByReference):
         path has converged.
     moves, merge
         Delete moves (and merge moves) after each converged path.
-    shrink_threshold, screen_iter, finalists, search_tol, init, jobs, kernel
+    shrink_threshold, screen_iter, finalists, screen_min_steps, search_tol, init, jobs, kernel
         The search's and the engine's options (`fd.fit`, docs/python-api.md).
     k_range, j_range, folds
         The grid and the folds of the ``bic`` and ``cv`` baselines (None: their defaults).
@@ -117,8 +117,9 @@ class FABPS(ModelByReference):
                  restarts: int = 3, random_state: int = 0, max_iter: int = 300,
                  tol: float = 1e-7, moves: bool = True, merge: bool = False,
                  shrink_threshold: float = 1e-3, screen_iter: int = 8, finalists: int = 2,
-                 search_tol: float = 1e-5, init: str = "auto", jobs: int = 1,
-                 kernel: str = "auto", k_range=None, j_range=None, folds: int | None = None):
+                 screen_min_steps: int = 1000, search_tol: float = 1e-5, init: str = "auto",
+                 jobs: int = 1, kernel: str = "auto", k_range=None, j_range=None,
+                 folds: int | None = None):
         self.model = model
         self.criterion = criterion
         self.max_states = max_states
@@ -131,6 +132,7 @@ class FABPS(ModelByReference):
         self.shrink_threshold = shrink_threshold
         self.screen_iter = screen_iter
         self.finalists = finalists
+        self.screen_min_steps = screen_min_steps
         self.search_tol = search_tol
         self.init = init
         self.jobs = jobs
@@ -197,7 +199,7 @@ class FABPS(ModelByReference):
                     raise FabdslError(f"FABPS: {name} is an option of the bic and cv "
                                       f"baselines, not of criterion {self.criterion!r}")
             for name in ("merge", "shrink_threshold", "screen_iter", "finalists",
-                         "search_tol", "init", "jobs", "kernel"):
+                         "screen_min_steps", "search_tol", "init", "jobs", "kernel"):
                 opts[name] = getattr(self, name)
         return opts
 

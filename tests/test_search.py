@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 import fabdsl as fd
 from fabdsl.engine.fabps import Engine, FitOptions
@@ -87,3 +88,61 @@ def test_inner_moves_run_out_before_state_moves_are_screened_again(monkeypatch):
     assert calls == [("state", 0), ("state", 1), ("inner", 1), ("inner", 2), ("inner", 3),
                      ("inner", 4), ("state", 4), ("state", 5), ("inner", 5), ("inner", 6),
                      ("state", 6)]
+
+
+def _scripted_candidates(n_steps: int, screen_min_steps: int):
+    """`_best_move` on four scripted candidates whose criterion after `screen_iter`
+    iterations ranks them in the opposite order of their converged criterion (the last
+    one still shrinking at the screen); returns the label it accepts."""
+    from types import SimpleNamespace
+
+    import fabdsl.engine.search as search
+
+    screened = {"a": -10.0, "b": -11.0, "c": -12.0, "d": -30.0}
+    converged = {"a": -8.0, "b": -7.5, "c": -9.0, "d": -5.0}
+    opt = SimpleNamespace(screen_iter=8, finalists=2, max_iter=300, tol=1e-7,
+                          search_tol=1e-5, screen_min_steps=screen_min_steps)
+
+    def iterate(state, max_iter, tag="", tol=None):
+        table = screened if max_iter == opt.screen_iter and tol is None else converged
+        return SimpleNamespace(label=state.label, wfic=table[state.label])
+
+    engine = SimpleNamespace(opt=opt, n_steps=n_steps, iterate=iterate)
+    runner = SimpleNamespace(engine=engine,
+                             map=lambda fn, tasks: [fn(engine, *args) for args in tasks])
+    start = SimpleNamespace(wfic=-20.0)
+    candidates = [(label, SimpleNamespace(label=label)) for label in screened]
+    label, best = search._best_move(runner, start, candidates)
+    return label
+
+
+def test_small_data_run_every_candidate_to_convergence():
+    """Below `screen_min_steps` the candidate that screens last but converges best is
+    accepted; above it the two best-screened finalists decide (docs/algorithm.md)."""
+    assert _scripted_candidates(n_steps=200, screen_min_steps=1000) == "d"
+    assert _scripted_candidates(n_steps=5000, screen_min_steps=1000) == "b"
+    assert _scripted_candidates(n_steps=200, screen_min_steps=0) == "b"
+
+
+def test_small_gaussian_hmm_reaches_the_three_state_optimum():
+    """The data set of the small-data benchmark (3-state Gaussian HMM, 10 x 20 steps,
+    seed 4 of `benchmarks/small_data.py`) on which the screened search stopped at a
+    4-state model, FIC -350.98, below the 3-state optimum every fresh fit reaches."""
+    trans = np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.15, 0.15, 0.7]])
+    start = np.array([0.5, 0.3, 0.2])
+    rng = np.random.default_rng([4, 200, 0])
+    s = np.empty((10, 20), dtype=int)
+    s[:, 0] = (rng.random(10)[:, None] > np.cumsum(start)).sum(axis=1)
+    for t in range(1, 20):
+        s[:, t] = np.minimum((rng.random(10)[:, None] > np.cumsum(trans, axis=1)[s[:, t - 1]])
+                             .sum(axis=1), 2)
+    x = rng.normal(np.take([-2.0, 0.0, 2.5], s), np.take([0.5, 0.7, 0.6], s))
+    model = "models/gaussian_hmm.py"
+    fits = {m: fd.fit(model, {"observations": x}, criterion="fic", max_states=6, restarts=3,
+                      seed=4, screen_min_steps=m)
+            for m in (FitOptions.screen_min_steps, 0)}
+    fresh = fd.fit(model, {"observations": x}, criterion="fic", max_states=3, restarts=3,
+                   seed=0, moves=False)
+    assert fits[0].n_states == 4 and fits[0].wfic < fresh.wfic - 1.0  # the screened miss
+    assert fits[FitOptions.screen_min_steps].n_states == 3
+    assert fits[FitOptions.screen_min_steps].wfic == pytest.approx(fresh.wfic, abs=1e-3)

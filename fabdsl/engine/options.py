@@ -32,6 +32,10 @@ class FitOptions:
     merge: bool = False
     screen_iter: int = 8  # iterations a move candidate gets before candidates are ranked
     finalists: int = 2  # candidates run to convergence per search round
+    # data of fewer steps run every move candidate to convergence, unscreened: there an
+    # iteration costs little and 8 iterations misrank candidates that are still shrinking
+    # (docs/small-data.md); 0 always screens
+    screen_min_steps: int = 1000
     search_tol: float = 1e-5  # convergence of finalists; the kept state is then run to `tol`
     init: str = "auto"  # "auto", "kmeans", "random" or "spread"; see `init_method`
     jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
@@ -57,6 +61,10 @@ class FitOptions:
                                  f"got {getattr(self, name)!r}")
         if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
             raise ValueError(f"seed must be an integer of at least 0, got {self.seed!r}")
+        if not (isinstance(self.screen_min_steps, (int, np.integer))
+                and self.screen_min_steps >= 0):
+            raise ValueError(f"screen_min_steps must be an integer of at least 0, "
+                             f"got {self.screen_min_steps!r}")
         for name in ("tol", "search_tol"):  # 0: always run max_iter iterations
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")

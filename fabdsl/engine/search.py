@@ -116,15 +116,25 @@ def _iterate(engine: Engine, state: PathState, max_iter: int, tag: str, tol: flo
 
 
 def _best_move(runner: Runner, state: PathState, candidates):
-    """Screen the candidates, run the best to convergence; the best if it beats `state`."""
+    """Screen the candidates, run the best to convergence; the best if it beats `state`.
+
+    On data of fewer than ``screen_min_steps`` steps every candidate runs to convergence
+    instead: screening only saves time, and there it misranks (a candidate still shrinking
+    after `screen_iter` iterations can rank last and converge best)."""
     if not candidates:
         return None
-    opt = runner.engine.opt
-    labels = [label for label, _ in candidates]
-    runs = runner.map(_iterate, [(c, opt.screen_iter, label, None) for label, c in candidates])
-    screened = sorted(zip(labels, runs, strict=True), key=lambda lc: lc[1].wfic, reverse=True)
+    engine = runner.engine
+    opt = engine.opt
+    if engine.n_steps < opt.screen_min_steps:
+        top = list(candidates)
+    else:
+        labels = [label for label, _ in candidates]
+        runs = runner.map(_iterate, [(c, opt.screen_iter, label, None)
+                                     for label, c in candidates])
+        screened = sorted(zip(labels, runs, strict=True), key=lambda lc: lc[1].wfic,
+                          reverse=True)
+        top = screened[: opt.finalists]
     tol = max(opt.tol, opt.search_tol)
-    top = screened[: opt.finalists]
     runs = runner.map(_iterate, [(c, opt.max_iter, label, tol) for label, c in top])
     label, best = max(zip([lc[0] for lc in top], runs, strict=True), key=lambda lc: lc[1].wfic)
     if not best.wfic > state.wfic + 1e-9 * abs(state.wfic):
