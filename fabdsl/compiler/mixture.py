@@ -158,20 +158,31 @@ class _Inner:
     up to four times (E-step, M-step, criterion, moves) is computed once.
 
     Arrays are (J, K, N): the component first, so that reductions over it run over whole
-    contiguous (K, N) slices, and each (k, n) row of the data last."""
+    contiguous (K, N) slices, and each (k, n) row of the data last. Only the active slots
+    of the parameters are evaluated (every active set asked of them is a subset: shrinkage
+    and moves only remove components); the others hold 0 and are never read."""
 
-    def __init__(self, logs: np.ndarray):
+    def __init__(self, logs: np.ndarray, finite: bool):
         self.logs = logs  # log f(x_n | theta_kj)
-        self.finite = bool(np.isfinite(logs).all())
+        self.finite = finite  # over the active slots
         self.posteriors: dict = {}
 
 
 class _Posterior:
     """The inner posterior of one tilt and active set: log sum_j (the E-step's term),
-    r_j and sum_j r_j log r_j, each per (k, n)."""
+    r_j and sum_j r_j log r_j, each per (k, n); `live` lists each state's active
+    components."""
 
-    def __init__(self, lse: np.ndarray, r: np.ndarray, neg_entropy: np.ndarray):
-        self.lse, self.r, self.neg_entropy = lse, r, neg_entropy
+    def __init__(self, lse: np.ndarray, r: np.ndarray, neg_entropy: np.ndarray,
+                 live: list):
+        self.lse, self.r, self.neg_entropy, self.live = lse, r, neg_entropy, live
+
+
+def _rows(arr: np.ndarray, jj: np.ndarray, k: int) -> np.ndarray:
+    """arr[jj, k] of a (J, K, ...) array: a view where jj is a run of components."""
+    if len(jj) and jj[-1] - jj[0] + 1 == len(jj):
+        return arr[jj[0] : jj[-1] + 1, k]
+    return arr[jj, k]
 
 
 class MixtureEmission(ObservedRows, Emission):
@@ -234,15 +245,27 @@ class MixtureEmission(ObservedRows, Emission):
     # ---- the inner posterior ---------------------------------------------------------------
     def _record(self, params: dict, values: np.ndarray) -> _Inner:
         """The component log-densities at `params`, computed once per parameter dict (the
-        last few are kept, keyed by the dict itself: parameters are never changed in place)."""
+        last few are kept, keyed by the dict itself: parameters are never changed in place).
+        Only the active slots are evaluated: an inactive slot is never read."""
         key = values.tobytes()
         for ref, k, rec in self._records:
             if ref is params and k == key:
                 return rec
         J, K = params["weights"].shape[1], len(values)
-        flat = self.comp.log_density(self.x, np.tile(values, J), self.compiled.flat(params))
-        logs = np.ascontiguousarray(flat.T).reshape(J, K, len(self.x))
-        rec = _Inner(logs)
+        live = (params["active"] > 0).T.reshape(-1)  # pseudo-states j * K + k
+        flat = self.compiled.flat(params)
+        tiled = np.tile(values, J)
+        if not live.all():
+            flat = {n: v[live] for n, v in flat.items()}
+            tiled = tiled[live]
+        found = self.comp.log_density(self.x, tiled, flat)  # (N, live pseudo-states)
+        if live.all():
+            logs = np.ascontiguousarray(found.T).reshape(J, K, len(self.x))
+        else:
+            logs = np.zeros((J * K, len(self.x)))
+            logs[live] = found.T
+            logs = logs.reshape(J, K, len(self.x))
+        rec = _Inner(logs, bool(np.isfinite(found).all()))
         self._records = [(params, key, rec), *self._records[:2]]
         return rec
 
@@ -250,7 +273,11 @@ class MixtureEmission(ObservedRows, Emission):
                    active: np.ndarray | None = None) -> _Posterior:
         """r_{n,k,j} propto c_kj f_kj (exp(-D / (2 W_kj-bar)) under FAB) over `active`."""
         rec = self._record(params, values)
-        active = params["active"] > 0 if active is None else active
+        own = params["active"] > 0
+        if active is None:
+            active = own
+        elif np.any(active & ~own):  # the record holds the active slots of `params` only
+            raise ValueError("mixture: an inner posterior over slots `params` does not use")
         key = (penalise, active.tobytes())
         post = rec.posteriors.get(key)
         if post is None:
@@ -259,28 +286,40 @@ class MixtureEmission(ObservedRows, Emission):
         return post
 
     def _tilted(self, rec: _Inner, params, penalise: bool, active) -> _Posterior:
+        """The posterior state by state over its active components only: an inactive slot
+        costs no exp (an exp of -inf is five times one of a finite value) and holds r = 0.
+        Each sum over the components adds them in slot order, as a sum over all slots with
+        zeros in the inactive ones would."""
         with np.errstate(divide="ignore"):
             extra = np.log(params["weights"])
         if penalise:
             extra = extra - 0.5 * self.D / np.maximum(params["occupancy"], 1e-300)
         finite = rec.finite and bool(np.isfinite(extra[active]).all())
-        joint = rec.logs + extra.T[:, :, None]
-        joint[~active.T] = -np.inf
-        m = joint.max(axis=0)
-        m = np.where(np.isfinite(m), m, 0.0)
-        joint -= m
+        J, K, N = rec.logs.shape
+        r = np.zeros((J, K, N))
+        lse, neg_entropy = np.empty((K, N)), np.empty((K, N))
+        live = [np.flatnonzero(active[k]) for k in range(K)]
         with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.exp(joint)
-            s = r.sum(axis=0)
-            log_s = np.log(s)
-            r /= np.where(s > 0, s, 1.0)
-            # sum_j r_j log r_j = sum_j r_j (joint_j - m) - log s, as sum_j r_j = 1
-            if finite:  # r = 0 exactly where the joint is -inf: the inactive slots
-                joint[~active.T] = 0.0
-                neg_entropy = np.einsum("jkn,jkn->kn", r, joint) - log_s
-            else:
-                neg_entropy = np.where(r > 0, r * (joint - log_s), 0.0).sum(axis=0)
-        return _Posterior(log_s + m, r, neg_entropy)
+            for k, jj in enumerate(live):
+                joint = _rows(rec.logs, jj, k) + extra[k, jj][:, None]
+                if finite and len(jj) == 1:  # r = 1: the one component's joint
+                    lse[k], r[jj[0], k], neg_entropy[k] = joint[0], 1.0, 0.0
+                    continue
+                m = joint.max(axis=0)
+                m = np.where(np.isfinite(m), m, 0.0)
+                joint -= m
+                rk = np.exp(joint)
+                s = rk.sum(axis=0)
+                log_s = np.log(s)
+                rk /= np.where(s > 0, s, 1.0)
+                r[jj, k] = rk
+                lse[k] = log_s + m
+                # sum_j r_j log r_j = sum_j r_j (joint_j - m) - log s, as sum_j r_j = 1
+                if finite:
+                    neg_entropy[k] = np.einsum("jn,jn->n", rk, joint) - log_s
+                else:
+                    neg_entropy[k] = np.where(rk > 0, rk * (joint - log_s), 0.0).sum(axis=0)
+        return _Posterior(lse, r, neg_entropy, live)
 
     def responsibilities(self, params, values, penalise: bool, active=None) -> np.ndarray:
         """(J, N, K) posterior of the component within each state (tilted under FAB)."""
@@ -300,14 +339,19 @@ class MixtureEmission(ObservedRows, Emission):
         with np.errstate(divide="ignore"):
             log_c = np.log(params["weights"])
         r = post.r
+        K, N = post.lse.shape
+        terms = np.empty((K, N))
         if rec.finite and np.isfinite(log_c[params["active"] > 0]).all():
-            # inactive slots have r = 0 exactly; their log c = -inf is not read
-            safe = np.where(np.isfinite(log_c), log_c, 0.0)
-            terms = np.einsum("jkn,jkn->kn", r, rec.logs) + np.einsum("jkn,kj->kn", r, safe)
+            for k, jj in enumerate(post.live):  # the active slots: r = 0 in the others
+                rk = _rows(r, jj, k)
+                terms[k] = (np.einsum("jn,jn->n", rk, _rows(rec.logs, jj, k))
+                            + np.einsum("jn,j->n", rk, log_c[k, jj]))
         else:
             with np.errstate(invalid="ignore"):
-                lj = rec.logs + log_c.T[:, :, None]
-                terms = np.where(r > 0, r * lj, 0.0).sum(axis=0)
+                for k, jj in enumerate(post.live):
+                    rk = _rows(r, jj, k)
+                    lj = _rows(rec.logs, jj, k) + log_c[k, jj][:, None]
+                    terms[k] = np.where(rk > 0, rk * lj, 0.0).sum(axis=0)
         return self._scatter(terms - post.neg_entropy)
 
     def inner_penalty(self, params) -> float:

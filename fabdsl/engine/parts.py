@@ -73,6 +73,12 @@ class DataPart:
         self.mask = problem.mask
         self.fused = fused_emissions(kernel, len(problem.emissions))
         self._departs = None
+        # the last posterior's reward-to-go (a weight refresh asks for it twice: the
+        # summary, then the weights) and the last weighted posterior w q an M-step's
+        # sums read (each of its sums asks again); keyed by the arrays themselves, which
+        # are never changed in place
+        self._to_go = (None, None, None)  # (q, states, reward-to-go)
+        self._weighted = (None, None, None)  # (q, w, w q)
 
     # ---- facts about the part ------------------------------------------------------------
     def facts(self) -> dict:
@@ -114,8 +120,14 @@ class DataPart:
 
     # ---- weights -------------------------------------------------------------------------
     def reward_to_go(self, q, states) -> np.ndarray:
+        held, held_states, value = self._to_go
+        q = _q(q)
+        if held is q and np.array_equal(held_states, states):
+            return value
         p = self.p
-        return reward_to_go(p.step_rewards(p.values[states], _q(q)), self.mask, p.discount)
+        value = reward_to_go(p.step_rewards(p.values[states], q), self.mask, p.discount)
+        self._to_go = (q, np.array(states), value)
+        return value
 
     def weight_summary(self, q, states):
         opts = self.p.weight_options
@@ -290,7 +302,16 @@ class DataPart:
         if passes is not None and passes[i] is not None:
             return e.fused_partial(passes[i], name, *args)
         q = _q(q)
-        return e.partial(q * w[..., None] if e.weighted else q, values, name, *args)
+        return e.partial(self._weighted_q(q, w) if e.weighted else q, values, name, *args)
+
+    def _weighted_q(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """w q (n, T, K), the same array for each sum of one M-step (a family may keep
+        what it derives from it, by identity, for the next sum)."""
+        held_q, held_w, value = self._weighted
+        if held_q is not q or held_w is not w:
+            value = q * w[..., None]
+            self._weighted = (q, w, value)
+        return value
 
     # ---- posteriors in restriction, moves and starts -------------------------------------
     def _sums(self, q) -> dict:
