@@ -301,22 +301,30 @@ class MixtureEmission(ObservedRows, Emission):
         live = [np.flatnonzero(active[k]) for k in range(K)]
         with np.errstate(divide="ignore", invalid="ignore"):
             for k, jj in enumerate(live):
+                if not len(jj):  # no component (never left by shrinkage or moves)
+                    lse[k], neg_entropy[k] = -np.inf, 0.0
+                    continue
                 joint = _rows(rec.logs, jj, k) + extra[k, jj][:, None]
                 if finite and len(jj) == 1:  # r = 1: the one component's joint
                     lse[k], r[jj[0], k], neg_entropy[k] = joint[0], 1.0, 0.0
                     continue
+                # all finite: the maximum is finite and s >= 1 (its own term is exp(0))
                 m = joint.max(axis=0)
-                m = np.where(np.isfinite(m), m, 0.0)
+                if not finite:
+                    m = np.where(np.isfinite(m), m, 0.0)
                 joint -= m
-                rk = np.exp(joint)
+                run = jj[-1] - jj[0] + 1 == len(jj)  # r's rows of this state are a view
+                rk = np.exp(joint, out=r[jj[0] : jj[-1] + 1, k]) if run else np.exp(joint)
                 s = rk.sum(axis=0)
                 log_s = np.log(s)
-                rk /= np.where(s > 0, s, 1.0)
-                r[jj, k] = rk
-                lse[k] = log_s + m
+                rk /= s if finite else np.where(s > 0, s, 1.0)
+                if not run:
+                    r[jj, k] = rk
+                np.add(log_s, m, out=lse[k])
                 # sum_j r_j log r_j = sum_j r_j (joint_j - m) - log s, as sum_j r_j = 1
                 if finite:
-                    neg_entropy[k] = np.einsum("jn,jn->n", rk, joint) - log_s
+                    np.einsum("jn,jn->n", rk, joint, out=neg_entropy[k])
+                    neg_entropy[k] -= log_s
                 else:
                     neg_entropy[k] = np.where(rk > 0, rk * (joint - log_s), 0.0).sum(axis=0)
         return _Posterior(lse, r, neg_entropy, live)
