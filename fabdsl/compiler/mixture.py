@@ -148,6 +148,11 @@ class CompiledMixture:
         return self.component.sample(rng, values, comp)
 
 
+def _live(source) -> np.ndarray:
+    """(J * K,) the active pseudo-states j * K + k of an M-step source."""
+    return source[-1].T.reshape(-1)
+
+
 def _component_params(params: dict) -> dict:
     return {n[len(PREFIX):]: v for n, v in params.items() if n.startswith(PREFIX)}
 
@@ -408,16 +413,28 @@ class MixtureEmission(ObservedRows, Emission):
         def inner(name, *args):
             return reduce("component", source, name, *args)
 
+        # the component family fits the active pseudo-states only (`partial` sums theirs);
+        # an inactive slot keeps its parameters
+        keep = active.T.reshape(-1)
         if previous is None:
-            prev_flat = self.comp._moment_start(inner("moments"), floor)
+            found = self.comp._moment_start(inner("moments"), floor)
+            # a slot removed at the start has no weight: its moments are zero
+            width = self.comp.width
+            zero = np.zeros(len(keep))
+            prev_flat = self.comp._moment_start(
+                (zero, np.zeros((len(keep), width)), np.zeros((len(keep), width))), floor)
+            for name, arr in found.items():
+                prev_flat[name][keep] = arr
+            prev = found
         else:
             prev_flat = self.compiled.flat(previous)
-        fitted = self.comp.solve(inner, np.tile(values, self.J), prev_flat, floor)
+            prev = {name: arr[keep] for name, arr in prev_flat.items()}
+        fitted = self.comp.solve(inner, np.tile(values, self.J)[keep], prev, floor)
         out = {"weights": mix, "active": active.astype(float), "occupancy": occ}
-        keep = active.T.reshape(-1)
         for name, arr in fitted.items():
-            arr = np.where(_expand(keep, arr), arr, prev_flat[name])  # inactive: unchanged
-            out[PREFIX + name] = self._unflat(arr, K)
+            full = np.array(prev_flat[name], dtype=float)  # inactive: unchanged
+            full[keep] = arr
+            out[PREFIX + name] = self._unflat(full, K)
         return out
 
     def _unflat(self, arr: np.ndarray, K: int) -> np.ndarray:
@@ -436,14 +453,16 @@ class MixtureEmission(ObservedRows, Emission):
         active) or ("start", centres, widths, active): where r comes from."""
         w = self.rows(weights)
         if name == "occupancy":  # from the pseudo-states' weights the refit reads next
-            comp_w = self._weights_of(weights, w, values, args[0])
-            occ = (comp_w @ np.ones(len(self.x))).reshape(self.J, -1).T
-            return occ, float(column_sums(w).sum())
+            source = args[0]
+            comp_w = self._weights_of(weights, w, values, source)
+            occ = np.zeros(source[-1].size)
+            occ[_live(source)] = comp_w @ np.ones(len(self.x))
+            return occ.reshape(self.J, -1).T, float(column_sums(w).sum())
         if name == "component":
             source, inner_name, *rest = args
             comp_w = self._weights_of(weights, w, values, source)
-            return self.comp.partial(inner_name, self.x, comp_w.T, np.tile(values, self.J),
-                                     *rest)
+            return self.comp.partial(inner_name, self.x, comp_w.T,
+                                     np.tile(values, self.J)[_live(source)], *rest)
         if name == "below":
             return self._below(weights, w, args[0])
         if name == "pair gaps":
@@ -464,12 +483,17 @@ class MixtureEmission(ObservedRows, Emission):
         return self._start_responsibilities(centres, widths, active)
 
     def _weights_of(self, weights, w, values, source) -> np.ndarray:
-        """(J * K, N) weights w r of each pseudo-state, kept for the solve's next sum."""
+        """(pseudo-states, N) weights w r of each active pseudo-state j * K + k of the
+        source (in that order), kept for the solve's next sum."""
         held, key, value = self._component_weights
         if held is weights and key is source:
             return value
         r = self._inner(values, source)
-        value = (r * w.T[None]).reshape(-1, len(self.x))
+        live = _live(source)
+        if live.all():
+            value = (r * w.T[None]).reshape(-1, len(self.x))
+        else:
+            value = r.reshape(-1, len(self.x))[live] * w.T[np.flatnonzero(live) % r.shape[1]]
         self._component_weights = (weights, source, value)
         return value
 
@@ -639,10 +663,6 @@ def logsumexp(x: np.ndarray, axis: int = 0, keepdims: bool = False) -> np.ndarra
     with np.errstate(divide="ignore"):
         out = np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)) + m
     return out if keepdims else np.squeeze(out, axis=axis)
-
-
-def _expand(keep: np.ndarray, arr: np.ndarray) -> np.ndarray:
-    return keep.reshape(-1, *([1] * (arr.ndim - 1)))
 
 
 def _renormalise(r: np.ndarray) -> np.ndarray:
