@@ -6,10 +6,11 @@ criterion wfic: what `fabdsl fit` does by default, timed end to end (after one w
 fit that compiles the numba kernel). Every configuration must select the same K and
 criterion; the table says so.
 
-    python benchmarks/paper_scale.py [--repeats 3] [--mixture]
+    python benchmarks/paper_scale.py [--repeats 3] [--mixture [--jobs 2]]
 
 With ``--mixture``, the paper's full setting instead: the mixture policy (J <= 5 per
-state) on three simulated data sets (`mixture_fits`).
+state) on three simulated data sets (`mixture_fits`), with EM iterations per fit and
+milliseconds per iteration.
 """
 
 from __future__ import annotations
@@ -38,14 +39,17 @@ def paper_data():
 MIXTURE_SEEDS = (1, 2, 3)
 
 
-def mixture_fits(seeds=MIXTURE_SEEDS) -> list[dict]:
+def mixture_fits(seeds=MIXTURE_SEEDS, jobs: int = 1) -> list[dict]:
     """The paper's full synthetic setting (section 5.1, Table 3): per seed, 400 x 30 steps
     simulated from `models/paper_synthetic.py` with that seed (as
     `examples/reproduce_paper.py` does), fitted with `models/paper_synthetic_mixture.py`
-    (J <= 5 per state) from K = 8, wFIC, one restart, seed = the data's seed.
+    (J <= 5 per state) from K = 8, wFIC, one restart, seed = the data's seed, `jobs`
+    processes for the move candidates.
 
-    Returns one dict per seed: seconds, K, J per state, criterion. A small warm-up fit
-    first compiles the kernel."""
+    Returns one dict per seed: seconds, K, J per state, criterion, and with ``jobs=1`` the
+    EM iterations of the whole fit (every path, move candidates included: a progress
+    callback counts them; forked workers' iterations are not seen, so None otherwise) and
+    milliseconds per iteration. A small warm-up fit first compiles the kernel."""
     import fabdsl as fd
 
     mixture = fd.load_model(ROOT / "models" / "paper_synthetic_mixture.py")
@@ -55,13 +59,21 @@ def mixture_fits(seeds=MIXTURE_SEEDS) -> list[dict]:
     rows = []
     for seed in seeds:
         data = fd.load_data(fd.simulate(single, truth, 400, 30, seed=seed), mixture)
+        count = [0]
+
+        def tick(_state, count=count):
+            count[0] += 1
+
         t0 = time.perf_counter()
-        res = fd.fit(mixture, data, criterion="wfic", restarts=1, seed=seed)
+        res = fd.fit(mixture, data, criterion="wfic", restarts=1, seed=seed, jobs=jobs,
+                     progress=tick)
         seconds = time.perf_counter() - t0
         J = [row["complexity"]["policy"]["components"]
              for row in res.parameters()["states"]]
+        iterations = count[0] if jobs == 1 else None
         rows.append({"seed": seed, "seconds": seconds, "K": res.n_states, "J": J,
-                     "wfic": res.wfic})
+                     "wfic": res.wfic, "jobs": jobs, "iterations": iterations,
+                     "ms_per_iteration": 1000 * seconds / iterations if iterations else None})
     return rows
 
 
@@ -82,13 +94,19 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--mixture", action="store_true",
                     help="the mixture-policy setting, seeds 1-3 (see mixture_fits)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="with --mixture: processes for the move candidates (default 1)")
     args = ap.parse_args()
     if args.mixture:
-        print("paper_synthetic_mixture, n·T = 12 000, K from 8, J <= 5, wfic, one restart\n")
-        print("| seed | seconds | K | J per state | criterion |\n|---|---|---|---|---|")
-        for r in mixture_fits():
-            print(f"| {r['seed']} | {r['seconds']:.2f} | {r['K']} | {r['J']} | "
-                  f"{r['wfic']:.6f} |")
+        print("paper_synthetic_mixture, n·T = 12 000, K from 8, J <= 5, wfic, one restart, "
+              f"jobs={args.jobs}\n")
+        print("| seed | seconds | EM iterations | ms per iteration | K | J per state | "
+              "criterion |\n|---|---|---|---|---|---|---|")
+        for r in mixture_fits(jobs=args.jobs):
+            its = "-" if r["iterations"] is None else r["iterations"]
+            per = "-" if r["ms_per_iteration"] is None else f"{r['ms_per_iteration']:.2f}"
+            print(f"| {r['seed']} | {r['seconds']:.2f} | {its} | {per} | {r['K']} | "
+                  f"{r['J']} | {r['wfic']!r} |")
         return
 
     model, data = paper_data()

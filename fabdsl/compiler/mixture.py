@@ -292,7 +292,7 @@ class MixtureEmission(ObservedRows, Emission):
 
     def _tilted(self, rec: _Inner, params, penalise: bool, active) -> _Posterior:
         """The posterior state by state over its active components only: an inactive slot
-        costs no exp (an exp of -inf is five times one of a finite value) and holds r = 0.
+        costs no exp (numpy's exp of -inf costs 3-4 times one of a finite value) and holds r = 0.
         Each sum over the components adds them in slot order, as a sum over all slots with
         zeros in the inactive ones would."""
         with np.errstate(divide="ignore"):
