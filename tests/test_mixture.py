@@ -169,6 +169,85 @@ def test_mstep_is_the_weighted_mle_of_each_component():
             assert np.exp(opt.x[1]) == pytest.approx(sd, abs=1e-5)
 
 
+def with_inactive_slots(params, active):
+    """The mixture parameters with only the `active` (K, J) slots in use, their weights
+    renormalised; inactive slots keep their (unused) component parameters."""
+    pe = {n: v.copy() for n, v in params["emissions"][1].items()}
+    pe["active"] = active.astype(float)
+    pe["weights"] = np.where(active, pe["weights"], 0.0)
+    pe["weights"] /= pe["weights"].sum(axis=1, keepdims=True)
+    pe["occupancy"] = np.where(active, pe["occupancy"], 0.0)
+    return pe
+
+
+# per state: all four, a run of two, a non-contiguous pair, one component
+ACTIVE = np.array([[1, 1, 1, 1], [0, 1, 1, 0], [1, 0, 0, 1], [0, 0, 1, 0]], dtype=bool)
+
+
+def test_inactive_slots_take_no_part_in_densities_posterior_and_bound():
+    """With some slots inactive (runs, gaps, a lone component): the log-density, the
+    tilted E-step term, the responsibilities (exactly 0 in inactive slots) and the
+    criterion's bound sum_j r_j (log c_kj f_kj - log r_j) against scipy over the active
+    components only."""
+    cm, data, engine, states, params, rng = tiny_problem(seed=5, n=4, T=5, K=4, J=4,
+                                                         criterion="fic")
+    e = engine.p.emissions[1]
+    pe = with_inactive_slots(params, ACTIVE)
+    values = cm.values[states]
+    a = data.actions[..., 0]
+    dens = norm.logpdf(a[..., None, None], pe["component.loc"][..., 0],
+                       pe["component.scale"][..., 0])  # (n, T, K, J)
+    with np.errstate(divide="ignore"):
+        log_c = np.where(ACTIVE, np.log(pe["weights"]), -np.inf)
+        tilt = np.where(ACTIVE, -0.5 * 2 / pe["occupancy"], 0.0)
+    np.testing.assert_allclose(e.log_density(pe, values), logsumexp(log_c + dens, axis=-1),
+                               rtol=1e-12)
+    joint = log_c + dens + tilt
+    np.testing.assert_allclose(e.estep_log_density(pe, values, True),
+                               logsumexp(joint, axis=-1), rtol=1e-12)
+    r = np.exp(joint - logsumexp(joint, axis=-1, keepdims=True))  # 0 where inactive
+    got = np.moveaxis(e.responsibilities(pe, values, True), 0, -1).reshape(r.shape)
+    np.testing.assert_allclose(got, r, rtol=1e-12, atol=1e-300)
+    assert np.all(got[..., ~ACTIVE] == 0.0)
+    assert np.all(got[..., 3, 2] == 1.0)  # the lone component takes every row
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(r > 0, r * (np.log(pe["weights"]) + dens - np.log(r)), 0.0)
+    np.testing.assert_allclose(e.bound_log_density(pe, pe, values, True), terms.sum(axis=-1),
+                               rtol=1e-11)
+
+
+def test_mstep_with_inactive_slots_refits_the_active_components_only():
+    """The M-step with inactive slots: each active component the (w q r)-weighted mean
+    and standard deviation, weights W_kj / W_k over the active ones, and every inactive
+    slot's parameters, weight and occupancy left as they were (0 for the last two)."""
+    cm, data, engine, states, params, rng = tiny_problem(seed=6, n=20, T=10, K=4, J=4,
+                                                         criterion="fic")
+    e = engine.p.emissions[1]
+    pe = with_inactive_slots(params, ACTIVE)
+    values = cm.values[states]
+    q = rng.dirichlet(np.ones(4), size=data.mask.shape)
+    weights = q * rng.uniform(0.5, 1.5, size=data.mask.shape)[..., None]
+    new = e.mstep(weights, values, pe, penalise=True, shrink=0.0)
+    np.testing.assert_array_equal(new["active"], ACTIVE.astype(float))
+    r = e.responsibilities(pe, values, True)  # (J, N, K)
+    a = data.actions[data.mask][:, 0]
+    wqr = weights[data.mask][None] * r
+    for k in range(4):
+        W = wqr[:, :, k].sum(axis=1)
+        np.testing.assert_allclose(new["weights"][k], W / W.sum(), rtol=1e-12)
+        np.testing.assert_allclose(new["occupancy"][k], W, rtol=1e-12)
+        for j in range(4):
+            if not ACTIVE[k, j]:
+                assert new["weights"][k, j] == 0.0 and new["occupancy"][k, j] == 0.0
+                for name in ("component.loc", "component.scale"):
+                    assert new[name][k, j, 0] == pe[name][k, j, 0]
+                continue
+            mean = np.sum(wqr[j, :, k] * a) / W[j]
+            sd = np.sqrt(np.sum(wqr[j, :, k] * (a - mean) ** 2) / W[j])
+            assert new["component.loc"][k, j, 0] == pytest.approx(mean, rel=1e-10)
+            assert new["component.scale"][k, j, 0] == pytest.approx(sd, rel=1e-10)
+
+
 @pytest.mark.parametrize("criterion", ["fic", "wfic", "ml"])
 def test_criterion_never_decreases_with_mixture_policy(criterion):
     """Spec §4's guarantee with the nested latent: no shrinkage, recorded (fixed) weights:
