@@ -346,3 +346,38 @@ def test_declaration_errors_and_check_output():
     assert "free parameters per state: 3*J_k - 1" in text
     assert "at most 5 components per state" in text
     assert "each component: closed-form" in text
+
+
+def test_a_part_reuses_w_q_and_the_reward_to_go_only_for_the_same_arrays():
+    """A part keeps the last w q (for an M-step's next sum) and the last reward-to-go (for
+    the weights after their summary); a different posterior or weights must not get the
+    kept ones. Checked against the mixture's sums and the reward-to-go made afresh."""
+    from fabdsl.engine.weights import reward_to_go
+
+    cm = mixture_model(K_max=3, J=3)
+    rng = np.random.default_rng(7)
+    # no recorded rewards: the reward (-s^2 - a^2 + 10) / 10 depends on the state
+    data = dataset_from_arrays(cm, {"observations": rng.normal(1.5, 1, size=(5, 6)),
+                                    "actions": rng.normal(1, 1, size=(5, 6))})
+    engine = Engine(cm.bind(data), FitOptions(criterion="wfic"))
+    states, params = random_mixture_params(cm, 3, 3, rng)
+    part = engine.data.parts.workers[0]
+    e = engine.p.emissions[1]
+    pe = params["emissions"][1]
+    values = cm.values[states]
+    source = ("params", pe, True, pe["active"] > 0)
+    q1, q2 = (rng.dirichlet(np.ones(3), size=data.mask.shape) for _ in range(2))
+    w1, w2 = (rng.uniform(0.5, 1.5, size=data.mask.shape) for _ in range(2))
+    for q, w in [(q1, w1), (q1, w2), (q2, w2), (q1, w1.copy()), (q1, w1)]:
+        got, _ = part.partial(q, w, 1, values, "occupancy", source)
+        fresh, _ = e.partial(q * w[..., None], values, "occupancy", source)
+        np.testing.assert_array_equal(got, fresh)
+    p = engine.p
+    assert not np.array_equal(p.step_rewards(values, q1), p.step_rewards(values, q2))
+    for q in (q1, q2, q1.copy(), q2):
+        expected = reward_to_go(p.step_rewards(values, q), p.mask, p.discount)
+        np.testing.assert_array_equal(part.reward_to_go(q, states), expected)
+    other = states[::-1]  # the same posterior array under other state values
+    expected = reward_to_go(p.step_rewards(p.values[other], q2), p.mask, p.discount)
+    assert not np.array_equal(expected, part.reward_to_go(q2, states))
+    np.testing.assert_array_equal(part.reward_to_go(q2, other), expected)

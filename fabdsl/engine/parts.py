@@ -27,6 +27,7 @@ from .forward_backward import forward_backward
 from .weights import apply_weights, reward_to_go, weight_summary
 
 KERNELS = ("numpy", "compiled", "fused")
+KEEP_ENTRIES = 2**22  # the largest w q (n, T, K) a part keeps between an M-step's sums
 
 
 @dataclass
@@ -310,7 +311,9 @@ class DataPart:
         held_q, held_w, value = self._weighted
         if held_q is not q or held_w is not w:
             value = q * w[..., None]
-            self._weighted = (q, w, value)
+            # kept while small: on long data the product outlives the M-step into the next
+            # E-step, memory a fit's peak would pay for
+            self._weighted = (q, w, value) if value.size <= KEEP_ENTRIES else (None,) * 3
         return value
 
     # ---- posteriors in restriction, moves and starts -------------------------------------
