@@ -169,6 +169,85 @@ def test_mstep_is_the_weighted_mle_of_each_component():
             assert np.exp(opt.x[1]) == pytest.approx(sd, abs=1e-5)
 
 
+def with_inactive_slots(params, active):
+    """The mixture parameters with only the `active` (K, J) slots in use, their weights
+    renormalised; inactive slots keep their (unused) component parameters."""
+    pe = {n: v.copy() for n, v in params["emissions"][1].items()}
+    pe["active"] = active.astype(float)
+    pe["weights"] = np.where(active, pe["weights"], 0.0)
+    pe["weights"] /= pe["weights"].sum(axis=1, keepdims=True)
+    pe["occupancy"] = np.where(active, pe["occupancy"], 0.0)
+    return pe
+
+
+# per state: all four, a run of two, a non-contiguous pair, one component
+ACTIVE = np.array([[1, 1, 1, 1], [0, 1, 1, 0], [1, 0, 0, 1], [0, 0, 1, 0]], dtype=bool)
+
+
+def test_inactive_slots_take_no_part_in_densities_posterior_and_bound():
+    """With some slots inactive (runs, gaps, a lone component): the log-density, the
+    tilted E-step term, the responsibilities (exactly 0 in inactive slots) and the
+    criterion's bound sum_j r_j (log c_kj f_kj - log r_j) against scipy over the active
+    components only."""
+    cm, data, engine, states, params, rng = tiny_problem(seed=5, n=4, T=5, K=4, J=4,
+                                                         criterion="fic")
+    e = engine.p.emissions[1]
+    pe = with_inactive_slots(params, ACTIVE)
+    values = cm.values[states]
+    a = data.actions[..., 0]
+    dens = norm.logpdf(a[..., None, None], pe["component.loc"][..., 0],
+                       pe["component.scale"][..., 0])  # (n, T, K, J)
+    with np.errstate(divide="ignore"):
+        log_c = np.where(ACTIVE, np.log(pe["weights"]), -np.inf)
+        tilt = np.where(ACTIVE, -0.5 * 2 / pe["occupancy"], 0.0)
+    np.testing.assert_allclose(e.log_density(pe, values), logsumexp(log_c + dens, axis=-1),
+                               rtol=1e-12)
+    joint = log_c + dens + tilt
+    np.testing.assert_allclose(e.estep_log_density(pe, values, True),
+                               logsumexp(joint, axis=-1), rtol=1e-12)
+    r = np.exp(joint - logsumexp(joint, axis=-1, keepdims=True))  # 0 where inactive
+    got = np.moveaxis(e.responsibilities(pe, values, True), 0, -1).reshape(r.shape)
+    np.testing.assert_allclose(got, r, rtol=1e-12, atol=1e-300)
+    assert np.all(got[..., ~ACTIVE] == 0.0)
+    assert np.all(got[..., 3, 2] == 1.0)  # the lone component takes every row
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(r > 0, r * (np.log(pe["weights"]) + dens - np.log(r)), 0.0)
+    np.testing.assert_allclose(e.bound_log_density(pe, pe, values, True), terms.sum(axis=-1),
+                               rtol=1e-11)
+
+
+def test_mstep_with_inactive_slots_refits_the_active_components_only():
+    """The M-step with inactive slots: each active component the (w q r)-weighted mean
+    and standard deviation, weights W_kj / W_k over the active ones, and every inactive
+    slot's parameters, weight and occupancy left as they were (0 for the last two)."""
+    cm, data, engine, states, params, rng = tiny_problem(seed=6, n=20, T=10, K=4, J=4,
+                                                         criterion="fic")
+    e = engine.p.emissions[1]
+    pe = with_inactive_slots(params, ACTIVE)
+    values = cm.values[states]
+    q = rng.dirichlet(np.ones(4), size=data.mask.shape)
+    weights = q * rng.uniform(0.5, 1.5, size=data.mask.shape)[..., None]
+    new = e.mstep(weights, values, pe, penalise=True, shrink=0.0)
+    np.testing.assert_array_equal(new["active"], ACTIVE.astype(float))
+    r = e.responsibilities(pe, values, True)  # (J, N, K)
+    a = data.actions[data.mask][:, 0]
+    wqr = weights[data.mask][None] * r
+    for k in range(4):
+        W = wqr[:, :, k].sum(axis=1)
+        np.testing.assert_allclose(new["weights"][k], W / W.sum(), rtol=1e-12)
+        np.testing.assert_allclose(new["occupancy"][k], W, rtol=1e-12)
+        for j in range(4):
+            if not ACTIVE[k, j]:
+                assert new["weights"][k, j] == 0.0 and new["occupancy"][k, j] == 0.0
+                for name in ("component.loc", "component.scale"):
+                    assert new[name][k, j, 0] == pe[name][k, j, 0]
+                continue
+            mean = np.sum(wqr[j, :, k] * a) / W[j]
+            sd = np.sqrt(np.sum(wqr[j, :, k] * (a - mean) ** 2) / W[j])
+            assert new["component.loc"][k, j, 0] == pytest.approx(mean, rel=1e-10)
+            assert new["component.scale"][k, j, 0] == pytest.approx(sd, rel=1e-10)
+
+
 @pytest.mark.parametrize("criterion", ["fic", "wfic", "ml"])
 def test_criterion_never_decreases_with_mixture_policy(criterion):
     """Spec §4's guarantee with the nested latent: no shrinkage, recorded (fixed) weights:
@@ -267,3 +346,38 @@ def test_declaration_errors_and_check_output():
     assert "free parameters per state: 3*J_k - 1" in text
     assert "at most 5 components per state" in text
     assert "each component: closed-form" in text
+
+
+def test_a_part_reuses_w_q_and_the_reward_to_go_only_for_the_same_arrays():
+    """A part keeps the last w q (for an M-step's next sum) and the last reward-to-go (for
+    the weights after their summary); a different posterior or weights must not get the
+    kept ones. Checked against the mixture's sums and the reward-to-go made afresh."""
+    from fabdsl.engine.weights import reward_to_go
+
+    cm = mixture_model(K_max=3, J=3)
+    rng = np.random.default_rng(7)
+    # no recorded rewards: the reward (-s^2 - a^2 + 10) / 10 depends on the state
+    data = dataset_from_arrays(cm, {"observations": rng.normal(1.5, 1, size=(5, 6)),
+                                    "actions": rng.normal(1, 1, size=(5, 6))})
+    engine = Engine(cm.bind(data), FitOptions(criterion="wfic"))
+    states, params = random_mixture_params(cm, 3, 3, rng)
+    part = engine.data.parts.workers[0]
+    e = engine.p.emissions[1]
+    pe = params["emissions"][1]
+    values = cm.values[states]
+    source = ("params", pe, True, pe["active"] > 0)
+    q1, q2 = (rng.dirichlet(np.ones(3), size=data.mask.shape) for _ in range(2))
+    w1, w2 = (rng.uniform(0.5, 1.5, size=data.mask.shape) for _ in range(2))
+    for q, w in [(q1, w1), (q1, w2), (q2, w2), (q1, w1.copy()), (q1, w1)]:
+        got, _ = part.partial(q, w, 1, values, "occupancy", source)
+        fresh, _ = e.partial(q * w[..., None], values, "occupancy", source)
+        np.testing.assert_array_equal(got, fresh)
+    p = engine.p
+    assert not np.array_equal(p.step_rewards(values, q1), p.step_rewards(values, q2))
+    for q in (q1, q2, q1.copy(), q2):
+        expected = reward_to_go(p.step_rewards(values, q), p.mask, p.discount)
+        np.testing.assert_array_equal(part.reward_to_go(q, states), expected)
+    other = states[::-1]  # the same posterior array under other state values
+    expected = reward_to_go(p.step_rewards(p.values[other], q2), p.mask, p.discount)
+    assert not np.array_equal(expected, part.reward_to_go(q2, states))
+    np.testing.assert_array_equal(part.reward_to_go(q2, other), expected)

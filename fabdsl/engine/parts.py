@@ -27,6 +27,7 @@ from .forward_backward import forward_backward
 from .weights import apply_weights, reward_to_go, weight_summary
 
 KERNELS = ("numpy", "compiled", "fused")
+KEEP_ENTRIES = 2**22  # the largest w q (n, T, K) a part keeps between an M-step's sums
 
 
 @dataclass
@@ -73,6 +74,12 @@ class DataPart:
         self.mask = problem.mask
         self.fused = fused_emissions(kernel, len(problem.emissions))
         self._departs = None
+        # the last posterior's reward-to-go (a weight refresh asks for it twice: the
+        # summary, then the weights) and the last weighted posterior w q an M-step's
+        # sums read (each of its sums asks again); keyed by the arrays themselves, which
+        # are never changed in place
+        self._to_go = (None, None, None)  # (q, states, reward-to-go)
+        self._weighted = (None, None, None)  # (q, w, w q)
 
     # ---- facts about the part ------------------------------------------------------------
     def facts(self) -> dict:
@@ -114,8 +121,14 @@ class DataPart:
 
     # ---- weights -------------------------------------------------------------------------
     def reward_to_go(self, q, states) -> np.ndarray:
+        held, held_states, value = self._to_go
+        q = _q(q)
+        if held is q and np.array_equal(held_states, states):
+            return value
         p = self.p
-        return reward_to_go(p.step_rewards(p.values[states], _q(q)), self.mask, p.discount)
+        value = reward_to_go(p.step_rewards(p.values[states], q), self.mask, p.discount)
+        self._to_go = (q, np.array(states), value)
+        return value
 
     def weight_summary(self, q, states):
         opts = self.p.weight_options
@@ -290,7 +303,18 @@ class DataPart:
         if passes is not None and passes[i] is not None:
             return e.fused_partial(passes[i], name, *args)
         q = _q(q)
-        return e.partial(q * w[..., None] if e.weighted else q, values, name, *args)
+        return e.partial(self._weighted_q(q, w) if e.weighted else q, values, name, *args)
+
+    def _weighted_q(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """w q (n, T, K), the same array for each sum of one M-step (a family may keep
+        what it derives from it, by identity, for the next sum)."""
+        held_q, held_w, value = self._weighted
+        if held_q is not q or held_w is not w:
+            value = q * w[..., None]
+            # kept while small: on long data the product outlives the M-step into the next
+            # E-step, memory a fit's peak would pay for
+            self._weighted = (q, w, value) if value.size <= KEEP_ENTRIES else (None,) * 3
+        return value
 
     # ---- posteriors in restriction, moves and starts -------------------------------------
     def _sums(self, q) -> dict:
