@@ -40,15 +40,12 @@ def simulate(compiled, states: np.ndarray, params: dict, n: int, T: int,
                 rng, values[s], _rows(params["emissions"][i], s), context)
         if t + 1 < T:
             act = draws["actions"][:, t] if "actions" in draws else np.zeros((n, 1))
-            if getattr(trans, "inputs", None):  # an input-driven transition: inputs at t + 1
-                probs = trans.step_probs(params["transition"], values, s, act,
-                                         {k: v[:, t + 1] for k, v in inputs.items()})
-            else:
-                probs = trans.step_probs(params["transition"], values, s, act)
+            probs = trans.step_probs(params["transition"], values, s, act,
+                                     {k: v[:, t + 1] for k, v in inputs.items()})
             s = _categorical(rng, probs)
-    out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam) for fam in fams}
+    out = {fam.variable.key: _squeeze(draws[fam.variable.key], fam.variable) for fam in fams}
     for var in getattr(compiled.declaration, "inputs", []):
-        out[var.key] = _squeeze(inputs[var.key], _Holder(var))
+        out[var.key] = _squeeze(inputs[var.key], var)
     out["states"] = states[hidden]
     # the simulated data as a data set holds them, for a policy's inputs and lags
     columns = SimpleNamespace(observations=draws["observations"], inputs=inputs,
@@ -83,13 +80,6 @@ def _propensities(compiled, values, hidden, params, draws, columns) -> np.ndarra
                                             {p: np.asarray(v)[[k]] for p, v in pol.items()})
         out[rows] = np.exp(np.asarray(log_d)[:, 0])
     return out.reshape(n, T)
-
-
-class _Holder:
-    """What `_squeeze` reads of a family: its variable."""
-
-    def __init__(self, variable):
-        self.variable = variable
 
 
 def _input_draws(compiled, n: int, T: int, rng) -> dict[str, np.ndarray]:
@@ -135,9 +125,9 @@ def _categorical(rng, probs: np.ndarray) -> np.ndarray:
     return np.minimum((u[:, None] > np.cumsum(probs, axis=1)).sum(axis=1), probs.shape[1] - 1)
 
 
-def _squeeze(arr, fam):
-    arr = arr[..., 0] if fam.variable.space.dim is None else arr
-    return arr.astype(np.int64) if fam.variable.space.discrete else arr
+def _squeeze(arr, variable):
+    arr = arr[..., 0] if variable.space.dim is None else arr
+    return arr.astype(np.int64) if variable.space.discrete else arr
 
 
 def _rewards(compiled, state_values, draws):

@@ -11,6 +11,7 @@ import json
 
 import numpy as np
 import pytest
+from recovery import assert_observations_recovered
 from scipy import stats
 from test_monotonic import assert_rising_path, fic_path
 
@@ -90,11 +91,7 @@ def test_ar_hmm_recovers_both_regimes():
     data = fd.simulate(m, TRUTH, n=20, T=100, seed=4)
     r = fd.fit(m, data, criterion="fic", seed=0, restarts=1, max_states=3)
     assert r.n_states == 2
-    rows = sorted((s["observation"] for s in r.parameters()["states"]), key=lambda o: o["phi"])
-    truth = sorted((s["observation"] for s in TRUTH["states"]), key=lambda o: o["phi"])
-    for got, want in zip(rows, truth, strict=True):
-        np.testing.assert_allclose([got["b"], got["phi"], got["scale"]],
-                                   [want["b"], want["phi"], want["scale"]], atol=0.1)
+    assert_observations_recovered(r, TRUTH, "phi", ["b", "phi", "scale"], atol=0.1)
 
 
 def test_the_criterion_never_decreases_with_a_lag():

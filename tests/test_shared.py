@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 import pytest
+from recovery import assert_observations_recovered
 from scipy import optimize, stats
 from test_monotonic import assert_rising_path, fic_path
 
@@ -88,10 +89,7 @@ def test_switching_regression_recovers_the_regimes_and_the_shared_scale():
     data = fd.simulate(m, TRUTH, n=10, T=100, seed=0)
     r = fd.fit(m, data, criterion="fic", seed=0, restarts=1, max_states=3)
     assert r.n_states == 2
-    rows = sorted((s["observation"] for s in r.parameters()["states"]), key=lambda o: o["b0"])
-    truth = sorted((s["observation"] for s in TRUTH["states"]), key=lambda o: o["b0"])
-    for got, want in zip(rows, truth, strict=True):
-        np.testing.assert_allclose([got["b0"], got["b1"]], [want["b0"], want["b1"]], atol=0.1)
+    rows = assert_observations_recovered(r, TRUTH, "b0", ["b0", "b1"], atol=0.1)
     assert rows[0]["scale"] == rows[1]["scale"]
     assert rows[0]["scale"] == pytest.approx(0.5, abs=0.05)
 

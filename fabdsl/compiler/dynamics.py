@@ -85,7 +85,18 @@ def _canonical(ranks: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.nda
     return distinct.reshape(-1, K, K).astype(np.int64), out
 
 
-class InputDrivenTransition:
+class SteppedTransition:
+    """A transition that can take one simulated step: the next state's distribution from
+    `step_matrices` (n, K', K), with each row's state, previous action and (for a
+    transition on inputs) the step's input values."""
+
+    def step_probs(self, params, values, prev_state, prev_action, inputs=None) -> np.ndarray:
+        """(n, K): distribution of the next state given each row's state index, action and
+        inputs (a dict of (n, width) arrays; unused by a transition without inputs)."""
+        return _rows(self.step_matrices(params, values, prev_action, inputs), prev_state)
+
+
+class InputDrivenTransition(SteppedTransition):
     """What transitions whose matrix changes with each step's inputs and previous action
     share (`SoftmaxTransition`, `LogScoreTransition`): expected counts kept per step,
     (n T, K, K), which their M-steps weigh by each step's covariates, and the covariate
@@ -127,9 +138,6 @@ class InputDrivenTransition:
             cols += [got[:, j] for j in range(var.space.width)]
         return cols
 
-    def step_probs(self, params, values, prev_state, prev_action, inputs=None) -> np.ndarray:
-        return _rows(self.step_matrices(params, values, prev_action, inputs), prev_state)
-
     def new_stats(self, K: int) -> np.ndarray:
         n, T = self.shape
         return np.zeros((n * T, K, K))
@@ -142,7 +150,7 @@ class InputDrivenTransition:
         stats.reshape(n, T, *stats.shape[1:])[:, t0:t1] += xi
 
 
-class TabularTransition:
+class TabularTransition(SteppedTransition):
     """One row per from-state (and per discrete previous action with ``by_action``)."""
 
     def __init__(self, spec: Tabular, prev_actions: np.ndarray | None, n_actions: int | None,
@@ -201,16 +209,12 @@ class TabularTransition:
     def expected_loglik(self, stats, params) -> float:
         return _xlogy_sum(stats, params["probs"])
 
-    def step_matrices(self, params, values, prev_action) -> np.ndarray:
+    def step_matrices(self, params, values, prev_action, inputs=None) -> np.ndarray:
         """(n, K', K): p(k | k', a) for each row's previous action (n, width)."""
         table = params["probs"]
         a = prev_action[:, 0].astype(np.int64) if self.by_action else np.zeros(len(prev_action),
                                                                                  int)
         return table[a]
-
-    def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
-        """(n, K): distribution of the next state given each row's state index and action."""
-        return _rows(self.step_matrices(params, values, prev_action), prev_state)
 
     def restrict(self, params, keep) -> dict:
         probs = params["probs"][:, keep][:, :, keep]
@@ -227,7 +231,7 @@ class TabularTransition:
         return {"probs": probs if self.by_action else probs[None]}
 
 
-class NearestRankTransition:
+class NearestRankTransition(SteppedTransition):
     """p(s | s', a') = lambda_j, s the j-th nearest state value to target(v_{s'}, a')."""
 
     def __init__(self, spec: NearestRank, state: sp.Symbol, action_symbols, prev_actions,
@@ -344,13 +348,9 @@ class NearestRankTransition:
         target = broadcast(self._target(values, *acts), shape)
         return nearest_ranks(values, target)
 
-    def step_matrices(self, params, values, prev_action) -> np.ndarray:
+    def step_matrices(self, params, values, prev_action, inputs=None) -> np.ndarray:
         """(n, K', K): p(k | k', a) for each row's previous action (n, width)."""
         return params["probs"][self._ranks_from(values, prev_action)]
-
-    def step_probs(self, params, values, prev_state, prev_action) -> np.ndarray:
-        """(n, K): distribution of the next state given each row's state index and action."""
-        return _rows(self.step_matrices(params, values, prev_action), prev_state)
 
     def matrices(self, params, values, t0, t1):
         ranks, index = self.patterns(values)
