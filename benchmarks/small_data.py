@@ -131,6 +131,30 @@ def bic_over_value_sets(kind: str, data: dict, restarts: int, seed: int) -> dict
     return best
 
 
+def fic_over_grid(kind: str, data: dict, restarts: int, seed: int) -> dict:
+    """FIC maximised over BIC's grid (the values 1..K, K = 1..K_MAX): each a FAB fit from
+    those states, without search moves (its shrinkage may still remove states), the best
+    FIC kept: FIC and BIC compared on one model space."""
+    import copy
+    import runpy
+
+    import fabdsl as fd
+
+    declared = runpy.run_path(str(MODELS[kind]))["model"]
+    best = {"fic": -np.inf}
+    for K in range(1, K_MAX + 1):
+        decl = copy.copy(declared)
+        decl.states = fd.States(max=K, values=tuple(float(v) for v in range(1, K + 1)))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = fd.fit(fd.load_model(decl), data, criterion="fic", restarts=restarts,
+                         seed=seed, moves=False)
+        if res.wfic > best["fic"]:
+            best = {"K": res.n_states, "values": res.state_values.tolist(),
+                    "fic": float(res.wfic)}
+    return best
+
+
 def hmmlearn_bic(kind: str, data: dict, restarts: int, seed: int) -> dict:
     """hmmlearn's BIC over K = 1..6, EM from uniform start and transition probabilities."""
     from hmmlearn import hmm
@@ -162,7 +186,8 @@ def hmmlearn_bic(kind: str, data: dict, restarts: int, seed: int) -> dict:
     return {"K": best_k}
 
 
-def run_cell(kind: str, nT: int, seed: int, restarts: int, value_sets: bool = False) -> dict:
+def run_cell(kind: str, nT: int, seed: int, restarts: int, value_sets: bool = False,
+             grid: bool = False) -> dict:
     data = simulate(kind, nT, seed)
     t0 = time.perf_counter()
     out = {"model": kind, "nT": nT, "seed": seed,
@@ -172,17 +197,20 @@ def run_cell(kind: str, nT: int, seed: int, restarts: int, value_sets: bool = Fa
         out["hmmlearn"] = hmmlearn_bic(kind, data, restarts, seed)
     elif value_sets:
         out["bic_sets"] = bic_over_value_sets(kind, data, restarts, seed)
+    if kind == "pomdp" and grid:
+        out["fic_grid"] = fic_over_grid(kind, data, restarts, seed)
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
 def table(rows: list[dict], sizes: list[int], datasets: int) -> str:
     """Markdown: correct K out of `datasets` per method and cell, with the K selected."""
-    sets = any("bic_sets" in r for r in rows)
-    methods = ("fic", "bic", "hmmlearn") + (("bic_sets",) if sets else ())
+    extra = {"bic_sets": "BIC over value sets", "fic_grid": "FIC over the grid"}
+    extra = {m: head for m, head in extra.items() if any(m in r for r in rows)}
+    methods = ("fic", "bic", "hmmlearn", *extra)
     lines = ["| model | n·T | fabdsl FIC | fabdsl BIC | hmmlearn BIC | "
-             + ("BIC over value sets | " if sets else "") + "BIC prefers FIC's model |",
-             "|---|---|---|---|---|---|" + ("---|" if sets else "")]
+             + "".join(f"{head} | " for head in extra.values()) + "BIC prefers FIC's model |",
+             "|---|---|---|---|---|---|" + "---|" * len(extra)]
     for kind in MODELS:
         for nT in sizes:
             cell = [r for r in rows if r["model"] == kind and r["nT"] == nT]
@@ -217,16 +245,19 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--value-sets", action="store_true",
                     help="POMDP: also BIC over every subset of the state values (63 fits)")
+    ap.add_argument("--fic-grid", action="store_true",
+                    help="POMDP: also FIC over BIC's grid (the values 1..K, K = 1..6)")
     ap.add_argument("--out", type=Path, default=None,
                     help="append every data set's record (JSON lines)")
     args = ap.parse_args(argv)
     # data set by data set over all cells, so that an interrupted run covers every cell
-    cells = [(kind, nT, seed, args.restarts, args.value_sets)
+    cells = [(kind, nT, seed, args.restarts, args.value_sets, args.fic_grid)
              for seed in range(args.first_seed, args.datasets)
              for nT in args.sizes for kind in args.models]
     t0 = time.perf_counter()
     def report(row):  # one line per data set on stderr, as it finishes
-        picks = ", ".join(f"{m} K={row[m]['K']}" for m in ("fic", "bic", "hmmlearn", "bic_sets")
+        picks = ", ".join(f"{m} K={row[m]['K']}" for m in ("fic", "bic", "hmmlearn", "bic_sets",
+                                                             "fic_grid")
                           if m in row)
         print(f"{row['model']} n·T={row['nT']} seed {row['seed']}: {picks} "
               f"({row['seconds']:.0f} s)", file=sys.stderr, flush=True)
