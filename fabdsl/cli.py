@@ -115,8 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes for restarts and move candidates (same result as 1)")
     p.add_argument("--kernel", choices=["auto", "compiled", "numpy", "fused"], default="auto",
                    help="forward-backward: compiled (numba, the 'fast' extra), numpy, fused "
-                        "(the emission and its statistics inside the compiled pass; one "
-                        "closed-form observation family, no policy), or auto (compiled when "
+                        "(the emissions and their statistics inside the compiled pass; "
+                        "closed-form families only), or auto (compiled when "
                         "numba is installed, fused from 2^18 steps where possible)")
     p.add_argument("--dask", metavar="ADDRESS",
                    help="run the E-step and the M-step's sums on this Dask scheduler "

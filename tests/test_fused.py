@@ -157,7 +157,9 @@ def reference(fam, x, lengths, values, params, log_p0, A, index, log_term, depar
 
     q, log_z = forward_backward(log_e, log_p0, transition, lengths, accumulate)
     w = q[emission.observed]
-    out = {"log_z": log_z, "expected": float(np.sum(q * log_e)), "occupancy": q.sum(axis=(0, 1)),
+    out = {"log_z": log_z, "expected": float(np.sum(q * log_e)),
+           "expected_log_f": float(np.sum(q * emission.log_density(params, values))),
+           "occupancy": q.sum(axis=(0, 1)),
            "observed_occupancy": w.sum(axis=0), "first": q[:, 0].sum(axis=0),
            "counts": counts, "q": q, "emission": emission, "weights": w}
     if fam.mstep is not None:
@@ -208,8 +210,9 @@ def check_all(fam, got, ref):
     close(got.counts, ref["counts"])
     if got.q is not None:
         close(got.q, ref["q"])
-    if fam.mstep is None:
-        assert got.stats.shape[0] == 0
+    if fam.mstep is None:  # the one statistic: the log-density, summed under q
+        assert got.stats.shape[0] == 1
+        assert got.stats.sum() == pytest.approx(ref["expected_log_f"], rel=RTOL)
         return
     n_m = fused.fused_functions(fam).n_mstep_stats
     assert n_m == len(ref["stats"])
@@ -401,3 +404,91 @@ def test_impossible_state_counts_zero_in_expected():
         expected = float(np.sum(np.where(q > 0, q * log_e, 0.0)))
     assert np.isfinite(got.expected)
     assert got.expected == pytest.approx(expected, rel=RTOL)
+
+
+# ---- several emissions in one pass ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_several_emissions_one_weighted(missing):
+    """An observation and a reward-weighted policy in one pass (as the paper's POMDP):
+    the log emission is log f_obs + w_t (log f_pol + tilt), and the policy's occupancy and
+    statistics carry w_t, as the numpy path's w q does. Missing values in one stream only
+    (not dense), or none (dense); a depart term and tilts on both."""
+    rng = np.random.default_rng(12)
+    lengths = np.array([9, 0, 1, 6, 2, 9, 4])
+    n, T, K, M = len(lengths), 9, 3, 2
+    obs_fam, xo, values, _ = normal_fixed(rng, n, T, K)
+    pol_fam, xa, _, pol_params = normal_free(rng, n, T, K)
+    xa = np.where(np.isnan(xa), 0.5, xa)  # every action recorded
+    if not missing:
+        xo = np.where(np.isnan(xo), 0.5, xo)
+    w = rng.uniform(0.2, 2.0, (n, T))
+    log_p0 = np.log(_stochastic(rng, K))
+    A = _stochastic(rng, (M, K, K))
+    index = rng.integers(0, M, size=(n, T))
+    tilt_o, tilt_a, depart = (-rng.uniform(0.1, 2.0, K) for _ in range(3))
+    centres = 3.0 + rng.normal(size=(K, 1)) if pol_fam.mstep.centred else None
+
+    passes = [fb_fused.FusedEmission(x=xo, **fused.fused_kernel(obs_fam, values, {}),
+                                     log_term=tilt_o),
+              fb_fused.FusedEmission(x=xa, **fused.fused_kernel(pol_fam, values, pol_params,
+                                                                centres),
+                                     log_term=tilt_a, weighted=True)]
+    got = fb_fused.fused_passes(passes, lengths, log_p0, A, index, weights=w,
+                                depart_term=depart, return_q=True)
+
+    mask = np.arange(T)[None, :] < lengths[:, None]
+    eo = FamilyEmission(obs_fam, xo, mask, False)
+    ea = FamilyEmission(pol_fam, xa, mask, True)
+    lf_o, lf_a = eo.log_density({}, values), ea.log_density(pol_params, values)
+    departs = np.arange(T)[None, :] < (lengths - 1)[:, None]
+    log_e = (lf_o + eo.observed[..., None] * tilt_o
+             + w[..., None] * (lf_a + ea.observed[..., None] * tilt_a)
+             + departs[..., None] * depart)
+
+    def transition(t0, t1):
+        return A[index[:, t0:t1]]
+
+    counts = np.zeros((M, K, K))
+
+    def accumulate(t0, t1, xi):
+        counts[...] += np.einsum("nla,nlij->aij", index[:, t0:t1, None] == np.arange(M), xi)
+
+    q, log_z = forward_backward(log_e, log_p0, transition, lengths, accumulate)
+    wq = q * w[..., None]
+    for r in got:  # the shared sums, the same in each emission's result
+        close(r.log_z, log_z)
+        close(r.q, q)
+        close(r.occupancy, q.sum(axis=(0, 1)))
+        close(r.first, q[:, 0].sum(axis=0))
+        close(r.counts, counts)
+        assert r.expected == pytest.approx(float(np.sum(q * log_e)), rel=RTOL)
+    ro, ra = got
+    close(ro.observed_occupancy, q[eo.observed].sum(axis=0))
+    close(ra.observed_occupancy, wq[ea.observed].sum(axis=0))
+    assert ro.stats.sum() == pytest.approx(float(np.sum(q * lf_o)), rel=RTOL)
+    n_m = fused.fused_functions(pol_fam).n_mstep_stats
+    for mine, theirs in zip(ra.stats[:n_m],
+                            pol_fam.mstep.statistics(ea.x, wq[ea.observed], values, centres),
+                            strict=True):
+        close(mine, theirs)
+    # E_q[w log f_pol] from the sums, as the criterion takes it
+    assert fused.expected_log_density(pol_fam, ra, values, centres, pol_params) == \
+        pytest.approx(float(np.sum(wq * lf_a)), rel=RTOL)
+
+
+def test_several_emissions_check_their_inputs():
+    rng = np.random.default_rng(13)
+    fam, x, values, params = normal_free(rng, 2, 5, 3)
+    kernel = fused.fused_kernel(fam, values, params, np.zeros((3, 1)))
+    one = fb_fused.FusedEmission(x=x, **kernel)
+    log_p0, A = np.log(np.full(3, 1 / 3)), np.full((3, 3), 1 / 3)
+    with pytest.raises(ValueError, match="at least one emission"):
+        fb_fused.fused_passes([], [5, 5], log_p0, A)
+    with pytest.raises(ValueError, match="weighted emission needs the step weights"):
+        fb_fused.fused_passes([one, fb_fused.FusedEmission(x=x, **kernel, weighted=True)],
+                              [5, 5], log_p0, A)
+    with pytest.raises(ValueError, match=r"emission 1: x needs shape \(2, 5, width\)"):
+        fb_fused.fused_passes([one, fb_fused.FusedEmission(x=x[:, :4], **kernel)],
+                              [5, 5], log_p0, A)

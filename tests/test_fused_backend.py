@@ -109,6 +109,32 @@ def test_fit_equals_the_engine(case):
     _same_params(a.params, b.params, rtol=1e-8)
 
 
+def test_paper_pomdp_fit_equals_the_engine():
+    """The paper's POMDP (an observation without free parameters, a reward-weighted
+    policy, weights refreshed from the posterior, nearest-rank transitions), both
+    emissions in the fused pass: the compiled kernel's fit, move for move."""
+    model = fd.load_model(ROOT / "models" / "paper_synthetic.py")
+    arrays = fd.simulate(model, ROOT / "examples" / "paper_synthetic.truth.json", 30, 25,
+                         seed=4)
+    data = fd.load_data(arrays, model)
+    opts = dict(criterion="wfic", max_states=5, restarts=1, seed=1)
+    seed = np.random.SeedSequence(1).spawn(1)[0]
+    a, moves_a = run_restart(Engine(model.bind(data), FitOptions(**opts, kernel="compiled")),
+                             0, seed)
+    engine = Engine(model.bind(data), FitOptions(**opts, kernel="fused"))
+    assert engine.kernel == "fused"
+    b, moves_b = run_restart(engine, 0, seed)
+    assert b.K == a.K
+    assert [m["move"] for m in moves_b] == [m["move"] for m in moves_a]
+    assert len(b.history) == len(a.history)
+    assert b.wfic == pytest.approx(a.wfic, rel=1e-10)
+    for key in ("loc", "scale"):
+        np.testing.assert_allclose(b.params["emissions"][1][key], a.params["emissions"][1][key],
+                                   rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(b.params["transition"]["probs"],
+                               a.params["transition"]["probs"], rtol=1e-8, atol=1e-8)
+
+
 def test_which_kernel_a_fit_gets(monkeypatch):
     model, data = _gauss_data(n=4, T=10)
     bound = model.bind(data)
@@ -120,9 +146,12 @@ def test_which_kernel_a_fit_gets(monkeypatch):
     assert Engine(bound, FitOptions(kernel="compiled")).kernel == "compiled"
     paper = fd.load_model(ROOT / "models" / "paper_synthetic.py")
     pdata = fd.load_data(ROOT / "examples" / "paper_synthetic.npz", paper)
-    assert Engine(paper.bind(pdata), FitOptions()).kernel == "compiled"  # a policy
-    with pytest.raises(FabdslError, match="one emission"):
-        fd.fit(paper, pdata, kernel="fused", restarts=1)
+    assert Engine(paper.bind(pdata), FitOptions()).kernel == "fused"  # both emissions
+    mixture = fd.load_model(ROOT / "models" / "paper_synthetic_mixture.py")
+    assert Engine(mixture.bind(fd.load_data(ROOT / "examples" / "paper_synthetic.npz",
+                                            mixture)), FitOptions()).kernel == "compiled"
+    with pytest.raises(FabdslError, match="the action family needs a closed-form M-step"):
+        fd.fit(mixture, pdata, kernel="fused", restarts=1)
 
 
 @pytest.mark.parametrize("criterion", ["fic", "ml"])

@@ -214,9 +214,12 @@ def test_dask_fit_equals_local_fit(client, tmp_path, case):
     assert fd.read_result(out)["n_states"] == local.n_states
 
 
-def test_dask_fit_with_the_fused_kernel_equals_local_fit(client, tmp_path):
+@pytest.mark.parametrize("case", ["gauss-fic", "paper-wfic"])
+def test_dask_fit_with_the_fused_kernel_equals_local_fit(client, tmp_path, case):
+    """An HMM, and the paper's POMDP (an observation and a reward-weighted policy in one
+    pass, the weights refreshed from the posterior)."""
     pytest.importorskip("numba")
-    path, truth, n, T, criterion, K = CASES["gauss-fic"]
+    path, truth, n, T, criterion, K = CASES[case]
     model = fd.load_model(path)
     arrays = _simulated(model, truth, n, T, seed=9)
     paths = [str(p) for p in _write_shards(arrays, tmp_path, 2)]
@@ -305,7 +308,7 @@ def test_dask_errors_name_what_is_wrong(client, tmp_path):
     with pytest.raises(FabdslError, match="jobs"):
         fd.fit(GAUSS, paths, dask=client, jobs=2)
     with pytest.raises(FabdslError, match="kernel 'fused' is not available for this model"):
-        fd.fit(PAPER, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
+        fd.fit(MIXTURE, [str(ROOT / "examples" / "paper_synthetic.npz")], dask=client,
                kernel="fused", restarts=1)
 
 

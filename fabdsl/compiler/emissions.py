@@ -127,7 +127,8 @@ class FamilyEmission(ObservedRows, Emission):
     def fusable(self) -> bool:
         from .fused import try_fused_functions
 
-        return self.fam.mstep is not None and self.fam.mstep.kind == "closed-form" and \
+        mstep = self.fam.mstep
+        return (mstep is None or mstep.kind == "closed-form") and \
             try_fused_functions(self.fam) is not None
 
     def fused_centres(self, previous: FusedPass | None, reduce, K: int) -> np.ndarray | None:

@@ -8,7 +8,9 @@ calls two jitted scalar functions generated here from the compiled family,
 - ``logpdf(xs, t, coef, k) -> float``: the log-density of row t of a sequence's data xs
   (T, width) for state k, summed over the row's entries;
 - ``stats(xs, t, coef, k, g, out)``: ``out[m, w, k] += g * h_m(xs[t, w])`` for every
-  statistic h_m of the closed-form M-step (on centred data when the M-step is centred).
+  statistic h_m of the closed-form M-step (on centred data when the M-step is centred),
+  then the log-density's part free of the parameters (all of it for a family without
+  free parameters), whose sum completes E_q[log f].
 
 In both, everything that does not depend on the data value (the state value, the free
 parameters, the centre, and every subexpression of them alone) is hoisted into per-state
@@ -79,14 +81,15 @@ class FusedFamily:
     logpdf : numba dispatcher
         ``logpdf(xs, t, coef, k) -> float`` with xs (T, width) and coef (n_coef, width, K)
         C-contiguous float64: state k's log-density of row t.
-    stats : numba dispatcher or None
+    stats : numba dispatcher
         ``stats(xs, t, coef, k, g, out)`` adds ``g * h_m`` to ``out[m, w, k]`` (out is
-        (n_stats, width, K)), coef (n_stat_coef, width, K); None without free
-        parameters.
+        (n_stats, width, K)), coef (n_stat_coef, width, K). Without free parameters its
+        one statistic is the log-density (so that the pass gives E_q[log f]).
     n_coef, n_stats, n_stat_coef : int
         Coefficient rows of logpdf, statistics accumulated, coefficient rows of stats.
     n_mstep_stats : int
-        The first statistics, the S_m of ``ClosedFormMStep.S`` in order. The next one is
+        The first statistics, the S_m of ``ClosedFormMStep.S`` in order (none without free
+        parameters). The next one is
         the log-density's part free of the parameters (``sum q c(x, s)``), so that
         ``E_q[log f]`` at any parameters is the M-step's objective plus it
         (`expected_log_density`).
@@ -100,7 +103,7 @@ class FusedFamily:
 
     width: int
     logpdf: Callable
-    stats: Callable | None
+    stats: Callable
     n_coef: int
     n_stats: int
     n_mstep_stats: int
@@ -108,7 +111,7 @@ class FusedFamily:
     centred: bool
     source: str
     _coef_fn: Callable
-    _stat_coef_fn: Callable | None
+    _stat_coef_fn: Callable
 
     def coefficients(self, fam, values: np.ndarray, params: dict) -> np.ndarray:
         """Per-state coefficients of `logpdf`.
@@ -150,8 +153,6 @@ class FusedFamily:
         -------
         (n_stat_coef, width, K) float, C-contiguous.
         """
-        if self._stat_coef_fn is None:
-            raise ValueError("the family has no free parameters, hence no statistics")
         values = np.asarray(values, dtype=float)
         K = len(values)
         if centres is None:
@@ -393,20 +394,19 @@ def _generate(fam, where: str) -> FusedFamily:
                                                       f"{where}: log-density")
     coef_fn = lambdify([s, *fam.param_symbols], logpdf_exprs)
     mstep = fam.mstep
-    stat_parts = stat_coefs = stat_fn = None
-    n_stats = n_stat_coef = n_mstep = 0
-    centred = False
-    if mstep is not None:
-        centred = bool(mstep.centred)
-        # centred statistics are of y = x - c: the centre is hoisted like a parameter
-        stats = [sp.sympify(h).subs(x, x - fam.centre) if centred else sp.sympify(h)
-                 for h in [*mstep.stats, _parameter_free_part(fam, centred)]]
-        n_mstep = len(mstep.stats)
-        if centred:
-            stats.append(x)  # sum q x: the weighted means, to centre the next pass at
-        stat_parts, stat_coefs, stat_exprs = _hoist(stats, x, "_d", f"{where}: statistics")
-        stat_fn = lambdify([s, fam.centre], stat_exprs)
-        n_stats, n_stat_coef = len(stat_parts), len(stat_coefs)
+    # without free parameters the one statistic is the log-density itself, whose sum is
+    # E_q[log f] (`expected_log_density`)
+    centred = bool(mstep is not None and mstep.centred)
+    # centred statistics are of y = x - c: the centre is hoisted like a parameter
+    stats = [sp.sympify(h).subs(x, x - fam.centre) if centred else sp.sympify(h)
+             for h in [*(mstep.stats if mstep is not None else []),
+                       _parameter_free_part(fam, centred)]]
+    n_mstep = len(mstep.stats) if mstep is not None else 0
+    if centred:
+        stats.append(x)  # sum q x: the weighted means, to centre the next pass at
+    stat_parts, stat_coefs, stat_exprs = _hoist(stats, x, "_d", f"{where}: statistics")
+    stat_fn = lambdify([s, fam.centre], stat_exprs)
+    n_stats, n_stat_coef = len(stat_parts), len(stat_coefs)
     source = _source(logpdf_parts, logpdf_coefs, stat_parts, stat_coefs, x, fam.width, where)
     logpdf, stats_jit = _jit(source, fam.width, len(logpdf_coefs), n_stats, n_stat_coef,
                              where)
@@ -525,6 +525,9 @@ def expected_log_density(fam, result, values: np.ndarray, centres: np.ndarray | 
     parameter-free statistic; no pass over the data."""
     fused = fused_functions(fam)
     mstep = fam.mstep
+    free = float(np.sum(result.stats[fused.n_mstep_stats]))
+    if mstep is None:  # the log-density is its parameter-free part
+        return free
     K = len(values)
     stats = list(result.stats[: fused.n_mstep_stats])
     if centres is None:
@@ -533,7 +536,7 @@ def expected_log_density(fam, result, values: np.ndarray, centres: np.ndarray | 
         objective = broadcast(mstep._objective_fn(*stats, np.asarray(values, float)[:, None],
                                                   centres, *fam.symbol_arrays(params)),
                               (K, fam.width))
-    return float(np.sum(objective) + np.sum(result.stats[fused.n_mstep_stats]))
+    return float(np.sum(objective) + free)
 
 
 def closed_form_params(fam, result, values: np.ndarray, centres: np.ndarray | None,

@@ -42,12 +42,10 @@ def fusable(problem) -> str | None:
     """Why `problem` cannot use the fused E-step, or None if it can."""
     if not fb_compiled.available():
         return "it needs numba: pip install 'fabdsl[fast]'"
-    if len(problem.emissions) != 1:
-        return "it takes a model with one emission (an observation family and no policy)"
-    e = problem.emissions[0]
-    if e.weighted or e.nested or not e.fusable():
-        return (f"the {e.role} family needs a closed-form M-step whose log-density numba "
-                f"can evaluate")
+    refused = [e.role for e in problem.emissions if e.nested or not e.fusable()]
+    if refused:
+        return (f"the {' and '.join(refused)} family needs a closed-form M-step (or no free "
+                f"parameters) and a log-density numba can evaluate")
     return None
 
 

@@ -1,13 +1,19 @@
 """A generic fused E-step: emissions evaluated, and posteriors reduced, inside the passes.
 
-:func:`fused_forward_backward` runs the one driver of :mod:`fabdsl.engine.fb_driver`
-(same phases, threading modes and numerics as the precomputed-emission kernel) with a
-reader built on two jitted scalar functions instead of an (n, T, K) log-emission array:
+:func:`fused_passes` runs the one driver of :mod:`fabdsl.engine.fb_driver` (same phases,
+threading modes and numerics as the precomputed-emission kernel) with a reader built on
+two jitted scalar functions per emission instead of an (n, T, K) log-emission array:
 
 - ``logpdf(xs, t, coef, k) -> float``, the log-density of row t of a sequence's data xs
   (T, width) for state k;
 - ``stats(xs, t, stat_coef, k, g, out)``, which adds g times each sufficient statistic of
   row t to ``out[:, :, k]`` (out is (n_stats, width, K)).
+
+A model's emissions (`FusedEmission`: an observation, a policy, several streams) all run
+in one pass: the step's log emission is the sum of theirs, a weighted emission (a policy)
+entering as w_t log f with its sums weighted by w_t. The reader is generated for the
+emissions' layout (how many, which weighted, which with statistics);
+:func:`fused_forward_backward` is the pass of one unweighted emission.
 
 The row is passed as (xs, t) and the state as an index into coefficient arrays with the
 state last, (D, width, K), not as views xs[t] and coef[k]: with the call inlined, the loop
@@ -26,12 +32,11 @@ Compiled once per machine: when the functions come from a module that
 are, given a cache directory), the driver's entries for them are generated into a module
 beside it that imports them by name, and numba caches that module's compilation. Other
 functions (written by hand, or generated without a cache directory) get in-memory
-entries, compiled once per process and pair of functions.
+entries, compiled once per process and set of functions.
 """
 
 from __future__ import annotations
 
-import inspect
 import sys
 import threading
 from collections.abc import Callable
@@ -48,81 +53,111 @@ from . import fb_driver
 LOG_FLOOR = -1.7976931348623157e308
 PARALLEL_MIN_WORK = fb_driver.PARALLEL_MIN_WORK  # steps x K^2 below which threads cost more
 
-# numba options of the reader's functions: those of the passes they are inlined in
-_JIT = """{
-    "source": {},
-    "emit": {"fastmath": {"contract", "reassoc", "nsz", "arcp"}},
-    "take": {"fastmath": {"contract", "reassoc", "nsz", "arcp"}},
-    "_stats": {},
-}"""
-_logpdf = _stats = None  # bound in each generated module: the family's functions
-
 _lock = threading.Lock()
-_entries: dict = {}  # (logpdf, stats) -> fb_driver.Entries
+_entries: dict = {}  # (functions, reader layout) -> fb_driver.Entries
 
 
-# --- the reader: plain Python, jitted in the generated module (see fb_driver) ----------------
+# --- the reader: generated per layout, jitted in the generated module (see fb_driver) --------
 #
-# Per sequence, src = (xs (T, width) data, obs (T,) observed steps, dense: every step
-# observed and no depart term (the common case, without a branch per step), coef (D, w, K)
-# the log-density's per-state coefficients, oterm (K,) added to the log-density of observed
-# steps, dterm (K,) to every step t < L - 1, L the length, scoef (Ds, w, K) the statistics'
-# coefficients). The accumulators: la (4, K) rows first-step posteriors, occupancy of
-# observed steps, of the other steps (kept apart: one sum per state and step where all
-# are observed), sum q log e per state; ls (n_stats, width, K) the statistics.
+# The layout is, per emission, whether the reward weight is its exponent and whether it
+# has statistics. Per sequence, src holds for each emission e: xs (T, width_e) its data,
+# obs (T,) its observed steps, coef (D, w, K) the log-density's per-state coefficients,
+# oterm (K,) added to its log-density of observed steps (a FAB factor), scoef (Ds, w, K)
+# the statistics' coefficients; then the weights w (T,), dense (every step observed by
+# every emission and no depart term: the common case, without a branch per step), dterm
+# (K,) added to every step t < L - 1, and L the length. A weighted emission enters as
+# w_t (log f + oterm), and its sums (occupancy and statistics) carry w_t, as the M-step's
+# w q does. The accumulators: la (3 + E, K) rows first-step posteriors, occupancy, sum
+# q log e, then each emission's (weighted) occupancy of its observed steps; ls (S, W, K)
+# every emission's statistics, emission e's in rows [offset_e, offset_e + n_stats_e).
+
+# numba options of the reader's functions: those of the passes they are inlined in
+_FAST = '{"fastmath": {"contract", "reassoc", "nsz", "arcp"}}'
+_JIT = f"""{{
+    "source": {{}},
+    "emit": {_FAST},
+    "take": {_FAST},
+}}"""
 
 
-def no_stats(xs, t, cr, k, g, out):
-    """The statistics function of a family without free parameters."""
-    return
+class Layout(NamedTuple):
+    """What the generated reader depends on besides the functions: per emission, whether
+    it is weighted, and its statistics' rows (0: none)."""
+
+    weighted: tuple[bool, ...]
+    n_stats: tuple[int, ...]
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        return tuple(int(v) for v in np.cumsum((0, *self.n_stats))[:-1])
 
 
-def source(data, i, L):
-    """Sequence i's data and observed steps, with the coefficients and terms."""
-    x, obs, dense, coef, oterm, dterm, scoef = data
-    return x[i], obs[i], dense[i], coef, oterm, dterm, L, scoef
+def _names(E: int) -> str:
+    return ", ".join(f"x{e}, o{e}, c{e}, u{e}, s{e}" for e in range(E))
 
 
-def emit(src, t0, nb, lz):
-    """The family's log-density of the block's observed steps, plus the terms."""
-    xs, obs, dense, coef, oterm, dterm, L, _ = src
-    K = coef.shape[2]
-    for j in range(nb):
-        t = t0 + j
-        base = j * K
-        if dense:
-            for k in range(K):
-                lz[base + k] = _logpdf(xs, t, coef, k) + oterm[k]
-        else:
-            if obs[t]:
-                for k in range(K):
-                    lz[base + k] = _logpdf(xs, t, coef, k) + oterm[k]
-            else:
-                for k in range(K):
-                    lz[base + k] = 0.0
-            if t < L - 1:
-                for k in range(K):
-                    lz[base + k] += dterm[k]
+def _reader_source(layout: Layout) -> str:
+    """``source``, ``emit`` and ``take`` for `layout` (see the comment above)."""
+    E = len(layout.weighted)
+    names = _names(E)
+    lines = ["def source(data, i, L):", f"    {names}, w, dense, dterm = data",
+             "    return (" + ", ".join(f"x{e}[i], o{e}[i], c{e}, u{e}, s{e}" for e in range(E))
+             + ", w[i], dense[i], dterm, L)", ""]
 
+    def term(e: int) -> str:  # emission e's tilted log-density of step t, state k
+        core = f"_logpdf{e}(x{e}, t, c{e}, k) + u{e}[k]"
+        return f"wt * ({core})" if layout.weighted[e] else core
 
-def take(src, t, base, g, ig, lz, la, ls):
-    """Occupancies, sum q log e, first-step posteriors and the family's statistics."""
-    xs, obs, dense, _, _, _, _, scoef = src
-    K = g.shape[0]
-    if dense or obs[t]:
-        for k in range(K):
-            gk = g[k] * ig
-            la[1, k] += gk
-            la[3, k] += gk * max(lz[base + k], LOG_FLOOR)
-            _stats(xs, t, scoef, k, gk, ls)
+    weighted = any(layout.weighted)
+    lines += ["def emit(src, t0, nb, lz):", f"    {names}, w, dense, dterm, L = src",
+              "    K = c0.shape[2]", "    for j in range(nb):", "        t = t0 + j",
+              "        base = j * K"]
+    lines += ["        wt = w[t]"] if weighted else []
+    lines += ["        if dense:", "            for k in range(K):",
+              "                lz[base + k] = " + " + ".join(term(e) for e in range(E)),
+              "        else:"]
+    if E == 1:  # the one emission sets the entry: no zeroing first
+        lines += ["            if o0[t]:", "                for k in range(K):",
+                  f"                    lz[base + k] = {term(0)}",
+                  "            else:", "                for k in range(K):",
+                  "                    lz[base + k] = 0.0"]
     else:
-        for k in range(K):
-            gk = g[k] * ig
-            la[2, k] += gk
-            la[3, k] += gk * max(lz[base + k], LOG_FLOOR)
-    if t == 0:
-        for k in range(K):
-            la[0, k] += g[k] * ig
+        lines += ["            for k in range(K):", "                lz[base + k] = 0.0"]
+        for e in range(E):
+            lines += [f"            if o{e}[t]:", "                for k in range(K):",
+                      f"                    lz[base + k] += {term(e)}"]
+    lines += ["            if t < L - 1:", "                for k in range(K):",
+              "                    lz[base + k] += dterm[k]", ""]
+
+    def sums(e: int, indent: str, g: str) -> list[str]:  # emission e's sums of weight g
+        out = [f"{indent}la[{3 + e}, k] += {g}"]
+        if layout.n_stats[e]:
+            out.append(f"{indent}_stats{e}(x{e}, t, s{e}, k, {g}, ls{e})")
+        return out
+
+    lines += ["def take(src, t, base, g, ig, lz, la, ls):",
+              f"    {names}, w, dense, dterm, L = src", "    K = g.shape[0]"]
+    lines += ["    wt = w[t]"] if weighted else []
+    for e, (n, off) in enumerate(zip(layout.n_stats, layout.offsets, strict=True)):
+        if n:  # emission 0 writes rows from 0: the accumulator itself, no view
+            lines.append(f"    ls{e} = ls" if off == 0 else f"    ls{e} = ls[{off}:{off + n}]")
+    lines += ["    if dense:", "        for k in range(K):", "            gk = g[k] * ig",
+              "            la[1, k] += gk",
+              "            la[2, k] += gk * max(lz[base + k], LOG_FLOOR)"]
+    for e in range(E):
+        if layout.weighted[e]:
+            lines.append(f"            gw{e} = gk * wt")
+        lines += sums(e, "            ", f"gw{e}" if layout.weighted[e] else "gk")
+    lines += ["    else:", "        for k in range(K):", "            gk = g[k] * ig",
+              "            la[1, k] += gk",
+              "            la[2, k] += gk * max(lz[base + k], LOG_FLOOR)"]
+    for e in range(E):
+        lines += [f"        if o{e}[t]:", "            for k in range(K):",
+                  "                gk = g[k] * ig" + (" * wt" if layout.weighted[e] else "")]
+        lines += sums(e, "                ", "gk")
+    lines += ["    if t == 0:", "        for k in range(K):", "            la[0, k] += g[k] * ig",
+              ""]
+    return "\n".join(lines)
 
 
 def _file_module(fn):
@@ -134,31 +169,39 @@ def _file_module(fn):
     return module
 
 
-def _entries_for(logpdf, stats) -> fb_driver.Entries:
-    """The passes instantiated for this pair of functions (once per process; once per
-    machine when they come from a cached generated module)."""
-    key = (logpdf, stats)
+def _entries_for(functions: tuple, layout: Layout) -> fb_driver.Entries:
+    """The passes instantiated for these functions ((logpdf, stats) per emission, stats
+    None without statistics) and layout: once per process, and once per machine when every
+    function comes from a cached generated module."""
+    key = (functions, layout)
     found = _entries.get(key)
     if found is not None:
         return found
     with _lock:
         if key in _entries:
             return _entries[key]
+        bound = {f"_{name}{e}": fn for e, pair in enumerate(functions)
+                 for name, fn in zip(("logpdf", "stats"), pair, strict=True) if fn is not None}
+        modules = {name: _file_module(fn) for name, fn in bound.items()}
         lines = [f"LOG_FLOOR = {LOG_FLOOR!r}"]
-        if stats is None:
-            lines.append(inspect.getsource(no_stats).replace("def no_stats(", "def _stats("))
-        module = _file_module(logpdf)
-        names = {"logpdf": logpdf} if stats is None else {"logpdf": logpdf, "stats": stats}
-        if module is not None and all(getattr(module, n, None) is f for n, f in names.items()):
-            # a cached module: import its functions by name, keep ours beside it
-            lines += [f"from {module.__name__} import {n} as _{n}" for n in names]
-            directory, namespace = Path(module.__file__).parent, None
+        cached = all(m is not None and getattr(m, _base(name), None) is bound[name]
+                     for name, m in modules.items())
+        if cached:  # cached modules: import their functions by name, keep ours beside them
+            lines += [f"from {modules[name].__name__} import {_base(name)} as {name}"
+                      for name in bound]
+            first = next(iter(modules.values()))
+            directory, namespace = Path(first.__file__).parent, None
         else:
-            directory, namespace = None, {f"_{n}": f for n, f in names.items()}
-        jit = _JIT if stats is None else _JIT.replace('    "_stats": {},\n', "")
-        reader = fb_driver.reader_text(source, emit, take, jit=jit, extra="\n".join(lines))
+            directory, namespace = None, bound
+        reader = "\n\n".join([*lines, _reader_source(layout), f"READER_JIT = {_JIT}\n"])
         found = _entries[key] = fb_driver.entries(reader, directory, namespace)
         return found
+
+
+def _base(name: str) -> str:
+    """The generated family module's name of a reader's function: ``_logpdf1`` ->
+    ``logpdf``."""
+    return name.lstrip("_").rstrip("0123456789")
 
 
 # --- public API ------------------------------------------------------------------------------
@@ -232,6 +275,195 @@ class FusedPass:
 
 
 
+@dataclass(frozen=True)
+class FusedEmission:
+    """One emission of a fused pass: its data, its generated functions and coefficients.
+
+    Attributes
+    ----------
+    x : (n, T, width) or (n, T) float
+        Its data; rows with a NaN entry are missing (no log-density, no statistics), and
+        rows beyond each length are never read.
+    logpdf : numba dispatcher
+        ``logpdf(xs, t, coef, k) -> float``: the log-density of row t of xs (T, width) for
+        state k (-inf marks an impossible state, but not every state of a step).
+    coef : (D, width, K) float
+        Per-state coefficients of `logpdf`; D must be what `logpdf` reads.
+    stats : numba dispatcher, optional
+        ``stats(xs, t, stat_coef, k, g, out)`` adding g h_m(xs[t]) to out[m, :, k] (out
+        is (n_stats, width, K)); required with n_stats > 0.
+    stat_coef : (Ds, width, K) float, optional
+        Per-state coefficients of `stats`; Ds must be what `stats` reads.
+    n_stats : int
+        Rows of `out` that `stats` writes.
+    log_term : (K,) float, optional
+        Added to the log-density of every observed step (a FAB factor ``-D_k / (2 N_k)``).
+    observed : (n, T) bool, optional
+        Steps the emission explains (default all); rows with NaN are excluded in any case.
+    weighted : bool
+        The step's weight w_t is the exponent of this emission (a policy): it enters the
+        pass as ``w_t (log f + log_term)``, and its occupancy and statistics carry w_t.
+    """
+
+    x: np.ndarray
+    logpdf: Callable
+    coef: np.ndarray
+    stats: Callable | None = None
+    stat_coef: np.ndarray | None = None
+    n_stats: int = 0
+    log_term: np.ndarray | None = None
+    observed: np.ndarray | None = None
+    weighted: bool = False
+
+
+def _checked(em: FusedEmission, K: int, n: int, T: int, where: str):
+    """(x (n, T, width), coef, stats or None, stat_coef, n_stats, log term, present)."""
+    x = np.asarray(em.x, dtype=np.float64)
+    if x.ndim == 2:
+        x = x[..., None]
+    if x.ndim != 3 or x.shape[:2] != (n, T):
+        raise ValueError(f"{where}x needs shape ({n}, {T}, width), got {x.shape}")
+    x = np.ascontiguousarray(x)
+    width = x.shape[2]
+    coef = np.ascontiguousarray(em.coef, dtype=np.float64)
+    if coef.ndim != 3 or coef.shape[1:] != (width, K):
+        raise ValueError(f"{where}coef needs shape (D, {width}, {K}), got {coef.shape}")
+    n_stats = int(em.n_stats)
+    if n_stats < 0:
+        raise ValueError(f"{where}n_stats must be >= 0, got {n_stats}")
+    stats = em.stats
+    if n_stats > 0:
+        if stats is None or em.stat_coef is None:
+            raise ValueError(f"{where}n_stats > 0 needs the stats function and stat_coef")
+        stat_coef = np.ascontiguousarray(em.stat_coef, dtype=np.float64)
+        if stat_coef.ndim != 3 or stat_coef.shape[1:] != (width, K):
+            raise ValueError(f"{where}stat_coef needs shape (Ds, {width}, {K}), got "
+                             f"{stat_coef.shape}")
+    else:
+        stats, stat_coef = None, np.zeros((0, width, K))
+    present = ~np.isnan(x).any(axis=-1)
+    if em.observed is not None:
+        observed = np.asarray(em.observed, dtype=bool)
+        if observed.shape != (n, T):
+            raise ValueError(f"{where}observed needs shape ({n}, {T}), got {observed.shape}")
+        present &= observed
+    return (x, coef, stats, stat_coef, n_stats, _vector(em.log_term, K, f"{where}log_term"),
+            np.ascontiguousarray(present))
+
+
+def fused_passes(
+    emissions: list[FusedEmission],
+    lengths: np.ndarray,
+    log_p0: np.ndarray,
+    A: np.ndarray,
+    index: np.ndarray | None = None,
+    *,
+    weights: np.ndarray | None = None,
+    depart_term: np.ndarray | None = None,
+    pair_counts: bool = True,
+    return_q: bool = False,
+) -> list[FusedResult]:
+    """Scaled forward-backward with every emission evaluated, and its statistics taken,
+    in the passes.
+
+    The log emission of step t in state k is the sum over `emissions` of their log-density
+    plus their `log_term` (times w_t for a weighted emission), plus `depart_term` on steps
+    t < length - 1.
+
+    Parameters
+    ----------
+    emissions : list of FusedEmission
+        At least one.
+    lengths : (n,) int
+        Steps of each sequence, in [0, T]; a sequence of length 0 has log_z = 0.
+    log_p0 : (K,) float
+        Log initial distribution.
+    A : (M, K, K) or (K, K) float
+        Transition matrices, ``A[m, k', k] = p(s_t = k | s_{t-1} = k')``.
+    index : (n, T) int or None
+        Matrix of each step (column 0 unused), as for ``forward_backward_indexed``;
+        ignored, and may be None, if M = 1.
+    weights : (n, T) float, optional
+        The step weights w_t; required when an emission is weighted.
+    depart_term : (K,) float, optional
+        Added to the log emission of every step t < length - 1, observed or not (the
+        transition's FAB factor).
+    pair_counts : bool
+        Whether to accumulate the transition counts.
+    return_q : bool
+        Also return the posterior marginals (n, T, K); they then double as the alpha/beta
+        store.
+
+    Returns
+    -------
+    list of FusedResult
+        One per emission: the pass's shared sums (log Z, sum q log e over all emissions,
+        occupancy, first steps, counts, q, the same objects in each) and the emission's
+        own observed occupancy and statistics (weighted by w_t for a weighted emission).
+
+    Notes
+    -----
+    The functions are trusted to read only ``coef[:D, :width, k]``,
+    ``stat_coef[:Ds, :width, k]`` and to write only ``out[:n_stats, :width, k]``: numba does
+    not check bounds. The generated functions of
+    :func:`fabdsl.compiler.fused.fused_functions`, described by its ``fused_kernel``,
+    match them.
+    """
+    if not fb_driver.available():
+        raise ImportError("fabdsl's fused forward-backward needs numba (pip install numba)")
+    if not emissions:
+        raise ValueError("a fused pass needs at least one emission")
+    log_p0 = np.asarray(log_p0, dtype=np.float64)
+    if log_p0.ndim != 1:
+        raise ValueError(f"log_p0 needs shape (K,), got {log_p0.shape}")
+    K = len(log_p0)
+    shape = np.shape(emissions[0].x)
+    if len(shape) not in (2, 3):
+        raise ValueError(f"x needs shape (n, T, width), got {shape}")
+    n, T = shape[:2]
+    single = len(emissions) == 1
+    checked = [_checked(em, K, n, T, "" if single else f"emission {e}: ")
+               for e, em in enumerate(emissions)]
+    lengths = fb_driver.checked_lengths(lengths, n, T)
+    A, index = fb_driver.checked_transitions(A, index, lengths, K, n, T)
+    dterm = _vector(depart_term, K, "depart_term")
+    layout = Layout(tuple(bool(em.weighted) for em in emissions),
+                    tuple(c[4] for c in checked))
+    if any(layout.weighted):
+        if weights is None:
+            raise ValueError("a weighted emission needs the step weights")
+        w = np.ascontiguousarray(weights, dtype=np.float64)
+        if w.shape != (n, T):
+            raise ValueError(f"weights need shape ({n}, {T}), got {w.shape}")
+    else:
+        w = np.zeros((n, 1))  # never read
+    within = np.arange(T)[None, :] < lengths[:, None]
+    dense = np.ones(n, dtype=bool) & (not dterm.any())
+    for c in checked:
+        dense &= ~(within & ~c[6]).any(axis=1)
+
+    functions = tuple((em.logpdf, c[2]) for em, c in zip(emissions, checked, strict=True))
+    entry = _entries_for(functions, layout)
+    data = tuple(a for x, coef, _, scoef, _, oterm, obs in checked
+                 for a in (x, obs, coef, oterm, scoef)) + (w, dense, dterm)
+    width = max(c[0].shape[2] for c in checked)
+    q = np.zeros((n, T, K)) if return_q else None
+    log_z, outer, la, st = fb_driver.run(entry, data, np.exp(log_p0), A, index, lengths,
+                                         bool(pair_counts), q,
+                                         ((3 + len(emissions), K),
+                                          (sum(layout.n_stats), width, K)))
+    counts = A * outer if pair_counts else None
+    expected = float(la[2].sum())
+    out = []
+    for e, (c, off) in enumerate(zip(checked, layout.offsets, strict=True)):
+        rows = st[off:off + c[4], : c[0].shape[2]]
+        out.append(FusedResult(log_z=log_z, expected=expected, occupancy=la[1],
+                               observed_occupancy=la[3 + e], first=la[0], counts=counts,
+                               stats=np.ascontiguousarray(rows.transpose(0, 2, 1)),
+                               q=q))
+    return out
+
+
 def fused_forward_backward(
     x: np.ndarray,
     lengths: np.ndarray,
@@ -250,116 +482,13 @@ def fused_forward_backward(
     pair_counts: bool = True,
     return_q: bool = False,
 ) -> FusedResult:
-    """Scaled forward-backward with the emission and the statistics evaluated in the passes.
-
-    Parameters
-    ----------
-    x : (n, T, width) or (n, T) float
-        Data; rows with a NaN entry are missing (no log-density, no statistics), and rows
-        beyond each length are never read.
-    lengths : (n,) int
-        Steps of each sequence, in [0, T]; a sequence of length 0 has log_z = 0.
-    logpdf : numba dispatcher
-        ``logpdf(xs, t, coef, k) -> float``: the log-density of row t of xs (T, width) for
-        state k (-inf marks an impossible state, but not every state of a step).
-    coef : (D, width, K) float
-        Per-state coefficients of `logpdf`; D must be what `logpdf` reads.
-    log_p0 : (K,) float
-        Log initial distribution.
-    A : (M, K, K) or (K, K) float
-        Transition matrices, ``A[m, k', k] = p(s_t = k | s_{t-1} = k')``.
-    index : (n, T) int or None
-        Matrix of each step (column 0 unused), as for ``forward_backward_indexed``;
-        ignored, and may be None, if M = 1.
-    stats : numba dispatcher, optional
-        ``stats(xs, t, stat_coef, k, g, out)`` adding g h_m(xs[t]) to out[m, :, k] (out
-        is (n_stats, width, K)); required with n_stats > 0.
-    stat_coef : (Ds, width, K) float, optional
-        Per-state coefficients of `stats`; Ds must be what `stats` reads.
-    n_stats : int
-        Rows of `out` that `stats` writes.
-    log_term : (K,) float, optional
-        Added to the log emission of every observed step (a FAB factor
-        ``-D_k / (2 N_k)``).
-    depart_term : (K,) float, optional
-        Added to the log emission of every step t < length - 1, observed or not (the
-        transition's FAB factor).
-    observed : (n, T) bool, optional
-        Steps the family explains (default all); rows with NaN are excluded in any case.
-    pair_counts : bool
-        Whether to accumulate the transition counts.
-    return_q : bool
-        Also return the posterior marginals (n, T, K); they then double as the alpha/beta
-        store.
+    """`fused_passes` on one unweighted emission (its fields as keywords, see
+    `FusedEmission`): the pass of a hidden Markov model.
 
     Returns
     -------
     FusedResult
-
-    Notes
-    -----
-    The functions are trusted to read only ``coef[:D, :width, k]``,
-    ``stat_coef[:Ds, :width, k]`` and to write only ``out[:n_stats, :width, k]``: numba does
-    not check bounds. The generated functions of
-    :func:`fabdsl.compiler.fused.fused_functions`, described by its ``fused_kernel``,
-    match them.
     """
-    if not fb_driver.available():
-        raise ImportError("fabdsl's fused forward-backward needs numba (pip install numba)")
-    x = np.asarray(x, dtype=np.float64)
-    if x.ndim == 2:
-        x = x[..., None]
-    if x.ndim != 3:
-        raise ValueError(f"x needs shape (n, T, width), got {x.shape}")
-    x = np.ascontiguousarray(x)
-    n, T, width = x.shape
-    log_p0 = np.asarray(log_p0, dtype=np.float64)
-    if log_p0.ndim != 1:
-        raise ValueError(f"log_p0 needs shape (K,), got {log_p0.shape}")
-    K = len(log_p0)
-    coef = np.ascontiguousarray(coef, dtype=np.float64)
-    if coef.ndim != 3 or coef.shape[1:] != (width, K):
-        raise ValueError(f"coef needs shape (D, {width}, {K}), got {coef.shape}")
-    lengths = fb_driver.checked_lengths(lengths, n, T)
-    A, index = fb_driver.checked_transitions(A, index, lengths, K, n, T)
-    n_stats = int(n_stats)
-    if n_stats < 0:
-        raise ValueError(f"n_stats must be >= 0, got {n_stats}")
-    if n_stats > 0:
-        if stats is None or stat_coef is None:
-            raise ValueError("n_stats > 0 needs the stats function and stat_coef")
-        stat_coef = np.ascontiguousarray(stat_coef, dtype=np.float64)
-        if stat_coef.ndim != 3 or stat_coef.shape[1:] != (width, K):
-            raise ValueError(f"stat_coef needs shape (Ds, {width}, {K}), got "
-                             f"{stat_coef.shape}")
-    else:
-        stats = None
-        stat_coef = np.zeros((0, width, K))
-    oterm = _vector(log_term, K, "log_term")
-    dterm = _vector(depart_term, K, "depart_term")
-    present = ~np.isnan(x).any(axis=-1)
-    if observed is not None:
-        observed = np.asarray(observed, dtype=bool)
-        if observed.shape != (n, T):
-            raise ValueError(f"observed needs shape ({n}, {T}), got {observed.shape}")
-        present &= observed
-    obs = np.ascontiguousarray(present)
-    within = np.arange(T)[None, :] < lengths[:, None]
-    dense_seq = ~(within & ~obs).any(axis=1) & (not dterm.any())
-
-    entry = _entries_for(logpdf, stats)
-    q = np.zeros((n, T, K)) if return_q else None
-    data = (x, obs, dense_seq, coef, oterm, dterm, stat_coef)
-    log_z, outer, la, st = fb_driver.run(entry, data, np.exp(log_p0), A, index, lengths,
-                                         bool(pair_counts), q,
-                                         ((4, K), (n_stats, width, K)))
-    return FusedResult(
-        log_z=log_z,
-        expected=float(la[3].sum()),
-        occupancy=la[1] + la[2],
-        observed_occupancy=la[1],
-        first=la[0],
-        counts=A * outer if pair_counts else None,
-        stats=np.ascontiguousarray(st.transpose(0, 2, 1)),
-        q=q if return_q else None,
-    )
+    emission = FusedEmission(x, logpdf, coef, stats, stat_coef, n_stats, log_term, observed)
+    return fused_passes([emission], lengths, log_p0, A, index, depart_term=depart_term,
+                        pair_counts=pair_counts, return_q=return_q)[0]

@@ -40,8 +40,8 @@ class FitOptions:
     init: str = "auto"  # "auto", "kmeans", "random" or "spread"; see `init_method`
     jobs: int = 1  # processes for restarts and move candidates; results equal the serial ones
     # forward-backward: "compiled" (numba, the `fast` extra), "numpy", "fused" (the
-    # log-density and M-step statistics inside the compiled pass, for a model with one
-    # closed-form emission: `engine.backend`), or "auto" (compiled when numba is installed,
+    # log-densities and M-step statistics inside the compiled pass, for a model whose
+    # emissions are all closed-form: `engine.backend`), or "auto" (compiled when numba is installed,
     # fused on long data where possible); all agree to rounding (tests/test_kernels.py)
     kernel: str = "auto"
 

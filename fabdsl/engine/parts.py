@@ -41,8 +41,9 @@ class PartPosterior:
 
 
 def fused_emissions(kernel: str, n_emissions: int) -> tuple[bool, ...]:
-    """Which emissions the fused pass evaluates: the one emission of a fusable model."""
-    return tuple(kernel == "fused" and i == 0 for i in range(n_emissions))
+    """Which emissions the fused pass evaluates: under the fused kernel, all of them
+    (`fabdsl.engine.backend.fusable` has checked that each can be)."""
+    return (kernel == "fused",) * n_emissions
 
 
 def _q(post) -> np.ndarray:
@@ -58,7 +59,7 @@ class DataPart:
         The model bound to this part's sequences (`fabdsl.engine.problem.Problem`).
     kernel
         ``numpy``, ``compiled`` (the numba kernel on precomputed log-densities) or
-        ``fused`` (the one emission's log-density and M-step statistics inside the pass);
+        ``fused`` (every emission's log-density and M-step statistics inside the pass);
         the engine's `fabdsl.engine.backend.choose_kernel` decides.
     first_sequence
         Index of the part's first sequence in the whole data set (for the seeded initial
@@ -242,7 +243,7 @@ class DataPart:
         stats = trans.new_stats(K)
         log_p0 = self.p.initial.log_probs(params["initial"])
         if any(self.fused):
-            post, sums = self._fused_estep(values, params, log_p0, terms, centres)
+            post, sums = self._fused_estep(values, params, w, log_p0, terms, centres)
             trans.accumulate_counts(stats, sums.pop("counts"))
         else:
             log_e = self._tilted_log_star(logs, w, terms)
@@ -277,23 +278,28 @@ class DataPart:
             log_e -= coefs[i][..., None] * scale
         return log_e
 
-    def _fused_estep(self, values, params, log_p0, terms, centres):
-        """The E-step of a part whose one emission is evaluated inside the fused pass."""
-        e = self.p.emissions[0]
-        tilt = {label: -scale for label, D, scale in terms if np.any(D > 0)}
-        from .fb_fused import FusedPass, fused_forward_backward
+    def _fused_estep(self, values, params, w, log_p0, terms, centres):
+        """The E-step of a part whose emissions are all evaluated inside the fused pass."""
+        from .fb_fused import FusedEmission, FusedPass, fused_passes
 
+        emissions = self.p.emissions
+        # the terms are the emissions' in order, then the transition's (if it has one)
+        tilts = [-scale if np.any(D > 0) else None for _label, D, scale in terms]
+        tilts += [None] * (len(emissions) + 1 - len(tilts))
+        passes = [FusedEmission(**e.fused_kernel(pe, values, c), log_term=tilt,
+                                weighted=e.weighted)
+                  for e, pe, c, tilt in zip(emissions, params["emissions"], centres,
+                                            tilts, strict=False)]
         A, index = self.p.transition.indexed(params["transition"], values)
-        kernel = e.fused_kernel(params["emissions"][0], values, centres[0])
-        result = fused_forward_backward(
-            lengths=self.p.lengths, log_p0=log_p0, A=A, index=index,
-            log_term=tilt.get(e.role), depart_term=tilt.get("transition"), return_q=True,
-            **kernel)
-        q, fused = result.q, FusedPass(result, centres[0])
-        sums = {"dot": result.expected, "log_z": float(np.sum(result.log_z)),
-                "first": result.first, "counts": result.counts,
-                "passes": (fused.without_posterior(),)}
-        return PartPosterior(q, (fused,)), sums
+        results = fused_passes(passes, self.p.lengths, log_p0, A, index,
+                               weights=w if any(e.weighted for e in emissions) else None,
+                               depart_term=tilts[len(emissions)], return_q=True)
+        fused = tuple(FusedPass(r, c) for r, c in zip(results, centres, strict=True))
+        first = results[0]
+        sums = {"dot": first.expected, "log_z": float(np.sum(first.log_z)),
+                "first": first.first, "counts": first.counts,
+                "passes": tuple(f.without_posterior() for f in fused)}
+        return PartPosterior(first.q, fused), sums
 
     # ---- the M-step's sums ---------------------------------------------------------------
     def partial(self, q, w, i: int, values, name: str, *args):
