@@ -10,6 +10,8 @@ and the paper's POMDP (`models/paper_synthetic.py`), all with K* = 3, at n·T fr
   POMDP's states carry values, FIC's delete moves keep any subset of 1..6, while the BIC
   grid fits the values 1..K only; this fits every non-empty subset by maximum likelihood
   (63 fits) and keeps the best BIC;
+* with ``--fic-grid`` (the POMDP only), FIC over the BIC grid's model space: the values
+  1..K for each K, each a FAB fit without search moves, the best FIC kept;
 * hmmlearn's BIC (HMMs only): `GaussianHMM` / `PoissonHMM` at each K = 1..6, its EM
   started from uniform start and transition probabilities (its default Dirichlet starts
   fall into local optima, issue 16), emission starts from its k-means, best of the
