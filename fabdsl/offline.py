@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .engine.staged_filter import forward_stages
 from .errors import DataError, FabdslError, FabdslWarning
 from .io.atomic import write_atomic
 
@@ -63,60 +64,6 @@ DEFAULT = "model_based"
 FALLBACK = ("dr", "mm_dr")  # the default when the model-based estimate was not asked for
 ESS_FRACTION = 0.05  # warn when the ESS at a step falls below this share of the sequences
 REWARD_TOL = 1e-6  # a logged reward matches a state when |r - r(s, a)| <= tol (1 + |r|)
-
-
-# ---- the forward algorithm, in stages -------------------------------------------------------
-
-def forward_stages(stages: list[np.ndarray], log_p0: np.ndarray, A: np.ndarray,
-                   index: np.ndarray | None, lengths: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Forward algorithm whose step emission is a product of stages applied in order.
-
-    Parameters
-    ----------
-    stages
-        S arrays (n, T, K): log-densities of the parts of step t's data (observation,
-        action, reward), in the order they are revealed.
-    log_p0
-        (K,) log initial distribution.
-    A, index
-        Transition matrices (M, K, K) and the (n, T) index of the matrix into each step
-        (None when M = 1), as `fabdsl.inference.Chain`.
-    lengths
-        (n,) sequence lengths; steps past a length contribute 0.
-
-    Returns
-    -------
-    log_norm : (S, n, T)
-        log p(stage s of step t | everything revealed before it); their sum over stages and
-        steps up to t is the prefix log-likelihood.
-    before : (S, n, T, K)
-        The filter just before stage s of step t is folded in.
-    """
-    S = len(stages)
-    n, T, K = stages[0].shape
-    log_norm = np.zeros((S, n, T))
-    before = np.zeros((S, n, T, K))
-    alpha = np.broadcast_to(np.exp(log_p0), (n, K)).copy()
-    for t in range(T):  # a loop over steps only; every operation is over sequences
-        running = (t < lengths)[:, None]
-        if t > 0:
-            M = A[:1] if index is None or A.shape[0] == 1 else A[index[:, t]]
-            alpha = np.where(running, np.einsum("nj,njk->nk", alpha, M), alpha)
-        for s, stage in enumerate(stages):
-            before[s, :, t] = alpha
-            x = stage[:, t]
-            top = np.max(np.where(alpha > 0, x, -np.inf), axis=1, keepdims=True)
-            safe = np.where(np.isfinite(top), top, 0.0)
-            u = alpha * np.exp(x - safe)
-            total = u.sum(axis=1, keepdims=True)
-            with np.errstate(divide="ignore"):
-                c = np.log(total[:, 0]) + safe[:, 0]
-            log_norm[s, :, t] = np.where(running[:, 0], c, 0.0)
-            ok = running & (total > 0)
-            # an impossible step (c = -inf) keeps its filter: the weights there are 0 anyway
-            alpha = np.where(ok, u / np.where(total > 0, total, 1.0), alpha)
-    return log_norm, before
 
 
 # ---- estimators: pure functions of arrays ---------------------------------------------------
@@ -362,14 +309,14 @@ def marginal_weights(terms: LogTerms, lengths: np.ndarray) -> MarginalWeights:
     mask = np.arange(terms.env.shape[1])[None, :] < lengths[:, None]
     norm_b, _ = forward_stages([terms.env, terms.policy, terms.reward], terms.log_p0,
                                terms.A, terms.index, lengths)
-    norm_e, before_e = forward_stages([terms.env, terms.reward], terms.log_p0, terms.A,
-                                      terms.index, lengths)
+    norm_e, before_reward = forward_stages([terms.env, terms.reward], terms.log_p0, terms.A,
+                                           terms.index, lengths, keep=1)
     log_pb = np.cumsum(norm_b.sum(axis=0), axis=1)
     log_pe = np.cumsum(norm_e.sum(axis=0) + terms.log_target, axis=1)
     with np.errstate(invalid="ignore"):
         w = np.exp(log_pe - log_pb)
     impossible = ~np.isfinite(w) & mask
-    return MarginalWeights(np.where(np.isfinite(w), w, 0.0), log_pe, log_pb, before_e[1],
+    return MarginalWeights(np.where(np.isfinite(w), w, 0.0), log_pe, log_pb, before_reward,
                            impossible)
 
 

@@ -250,14 +250,41 @@ def test_stages_do_not_change_the_forward_total(n, T, K, seed):
     index = rng.integers(0, 2, size=(n, T))
     p0 = rng.dirichlet(np.ones(K))
     lengths = rng.integers(1, T + 1, size=n)
-    norm, before = offline.forward_stages([a, b], np.log(p0), A, index, lengths)
+    norm, before = offline.forward_stages([a, b], np.log(p0), A, index, lengths, keep=0)
     alpha, log_z = decoding.filter_numpy(a + b, np.log(p0), A, index, lengths)
     np.testing.assert_allclose(norm.sum(axis=(0, 2)), log_z, rtol=1e-10, atol=1e-10)
     # the filter before the first stage of t+1's successor is the one-step filter at t
     last = lengths - 1
     for i in range(n):
-        post = before[0, i, last[i]] * np.exp(a[i, last[i]] + b[i, last[i]])
+        post = before[i, last[i]] * np.exp(a[i, last[i]] + b[i, last[i]])
         np.testing.assert_allclose(post / post.sum(), alpha[i, last[i]], rtol=1e-8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 6), st.integers(1, 4), st.integers(1, 3),
+       st.integers(0, 2**31 - 1))
+def test_compiled_staged_filter_equals_the_numpy_loop(n, T, K, S, seed):
+    """Ragged lengths, one or several matrices, impossible stages (-inf everywhere at a
+    step, and a state ruled out)."""
+    pytest.importorskip("numba")
+    from fabdsl.engine import staged_filter
+
+    rng = np.random.default_rng(seed)
+    stages = [rng.normal(size=(n, T, K)) * 3 for _ in range(S)]
+    stages[0][rng.random((n, T)) < 0.1] = -np.inf
+    stages[-1][..., 0][rng.random((n, T)) < 0.3] = -np.inf
+    M = int(rng.integers(1, 3))
+    A = rng.dirichlet(np.ones(K), size=(M, K))
+    index = rng.integers(0, M, size=(n, T)) if M > 1 else None
+    p0 = rng.dirichlet(np.ones(K))
+    lengths = rng.integers(0, T + 1, size=n)
+    keep = int(rng.integers(0, S))
+    got = staged_filter.forward_stages(stages, np.log(p0), A, index, lengths, keep=keep)
+    idx = np.zeros((n, T), dtype=np.int64) if index is None else index
+    ref = staged_filter._forward_stages_numpy(stages, p0, A[:1] if M == 1 else A, idx,
+                                               lengths, keep)
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[1], ref[1], rtol=1e-12, atol=1e-15)
 
 
 @settings(max_examples=40, deadline=None)
