@@ -84,12 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", metavar="DATA", nargs="+",
                    help="data file (.npz, or a long table: .csv, .tsv, .parquet), or "
                         "several: shards of sequences, taken in order")
-    p.add_argument("--sequence", metavar="COLUMN",
-                   help="a table's column of sequence ids (default: the table is one "
-                        "sequence)")
-    p.add_argument("--order", metavar="COLUMN",
-                   help="a table's column that orders the steps of a sequence (default: "
-                        "the rows' order)")
+    _table_columns(p)
     p.add_argument("--out", "-o", metavar="RESULT", help="write the result file (.json)")
     p.add_argument("--max-states", type=int, metavar="K", help="start from K states")
     p.add_argument("--criterion", choices=["wfic", "fic", "ml", "bic", "cv"], default="wfic",
@@ -158,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", metavar="LOGS", nargs="+",
                    help="off-policy evaluation from logged trajectories (.npz or a table; "
                         "'propensities' used when present): docs/offline-evaluation.md")
+    _table_columns(p, "with --data: ")
     p.add_argument("--behaviour", metavar="JSON",
                    help="with --data: result file of a fit of the logs that describes the "
                         "behaviour (a FIC or ML fit), fitted with --model; default RESULT")
@@ -201,7 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "parameters")
     p.add_argument("model", metavar="MODEL", help="model file (.py)")
     p.add_argument("data", metavar="DATA", nargs="+",
-                   help="data file (.npz), or several: shards of sequences, taken in order")
+                   help="data file (.npz, or a long table: .csv, .tsv, .parquet), or "
+                        "several: shards of sequences, taken in order")
+    _table_columns(p)
     p.add_argument("--params", required=True, metavar="JSON",
                    help="a result file of fabdsl fit, or a parameter file as simulate reads")
     p.add_argument("--out", "-o", required=True, metavar="DECODED",
@@ -213,6 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", metavar="MODEL")
     p.set_defaults(run=run_check)
     return parser
+
+
+def _table_columns(p, prefix: str = "") -> None:
+    """The options naming a long table's sequence and order columns."""
+    p.add_argument("--sequence", metavar="COLUMN",
+                   help=f"{prefix}a table's column of sequence ids (default: the table is one "
+                        "sequence)")
+    p.add_argument("--order", metavar="COLUMN",
+                   help=f"{prefix}a table's column that orders the steps of a sequence "
+                        "(default: the rows' order)")
 
 
 def run_fit(args) -> int:
@@ -340,7 +348,7 @@ def run_evaluate_offline(args) -> int:
     model = api.load_model(args.model)
     result = persist.load_result(args.result, model)
     behaviour = persist.load_result(args.behaviour, model) if args.behaviour else None
-    data = args.data[0] if len(args.data) == 1 else list(args.data)
+    data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)
     ev = evaluate_offline(result, data, behaviour=behaviour, n_boot=args.boot,
                           seed=args.seed, model_boot=args.model_boot)
     if args.estimator is not None:
@@ -390,7 +398,7 @@ def run_decode(args) -> int:
     check_target(args.out, "decoded file", inputs)
     model = api.load_model(args.model)
     decoder = Decoder(model, args.params)
-    data = api.load_data(args.data, model)
+    data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)
     decoded = decoder.decode(data)
     buf = io.BytesIO()
     np.savez(buf, **decoded.arrays())

@@ -107,6 +107,32 @@ def test_fitting_the_csv_on_the_command_line_equals_fitting_the_npz(synthetic, t
     assert a["states"] == b["states"]
 
 
+def test_decoding_and_evaluating_the_csv_equal_the_npz(synthetic, tmp_path):
+    """`fabdsl decode` and `fabdsl evaluate --data` read a table with the fit's column
+    options, and give what the .npz gives."""
+    path, _, df = synthetic
+    df.to_csv(tmp_path / "d.csv", index=False)
+    fitted = tmp_path / "fit.json"
+    assert main(["fit", SYNTHETIC, str(path), "-o", str(fitted), *FAST]) == 0
+    table = [str(tmp_path / "d.csv"), "--sequence", "trial", "--order", "time"]
+    out = {}
+    for name, data in (("npz", [str(path)]), ("csv", table)):
+        decoded = tmp_path / f"{name}.decoded.npz"
+        assert main(["decode", SYNTHETIC, *data, "--params", str(fitted), "-o",
+                     str(decoded)]) == 0
+        evaluation = tmp_path / f"{name}.evaluation.json"
+        assert main(["evaluate", str(fitted), "--model", SYNTHETIC, "--data", *data,
+                     "--boot", "20", "--model-boot", "0", "--json", str(evaluation)]) == 0
+        with np.load(decoded) as npz:
+            out[name] = ({k: npz[k] for k in npz.files},
+                         json.loads(evaluation.read_text()))
+    (dec_a, ev_a), (dec_b, ev_b) = out["npz"], out["csv"]
+    assert dec_a.keys() == dec_b.keys()
+    for key in dec_a:
+        np.testing.assert_allclose(dec_b[key], dec_a[key], rtol=1e-12, atol=1e-12)
+    assert ev_b["value"] == pytest.approx(ev_a["value"], rel=1e-12)
+
+
 def flags_table():
     return pd.DataFrame({"id": [1, 1, 1, 2, 2, 2], "t": [0, 1, 2, 0, 1, 2],
                          "rt": [0.3, 0.5, 0.4, 1.2, 0.9, 1.1],
