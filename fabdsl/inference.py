@@ -231,9 +231,9 @@ class Decoder:
 
         Notes
         -----
-        On long data (`fabdsl.inference_fused.FUSED_MIN_STEPS`) a model whose one emission
-        is a closed-form plain family runs the fused pass, which evaluates the log-density
-        inside the recursion (`fabdsl.inference_fused`).
+        On long data (`fabdsl.inference_fused.FUSED_MIN_STEPS`) a model whose every
+        emission is a closed-form plain family runs the fused pass, which evaluates the
+        log-densities inside the recursion (`fabdsl.inference_fused`).
         """
         from .inference_fused import FUSED_MIN_STEPS, fused_viterbi
 

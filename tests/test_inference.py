@@ -453,9 +453,9 @@ def test_log_likelihood_and_score_refuse_a_numpy_array():
 
 
 def test_fused_viterbi_is_the_array_viterbi():
-    """The pass with the log-density inside it (a one-emission closed-form model) gives the
-    array route's path and log-probability: ragged lengths, a missing observation, a long
-    sequence on two threads."""
+    """The pass with the log-densities inside it (closed-form models: an HMM, and the
+    paper's POMDP with its policy) gives the array route's path and log-probability:
+    ragged lengths, a missing observation, a long sequence on two threads."""
     from fabdsl import inference as inf
     from fabdsl.inference_fused import fused_viterbi
 
@@ -471,11 +471,23 @@ def test_fused_viterbi_is_the_array_viterbi():
         path, log_prob = fused_viterbi(decoder, data, split_min=split_min)
         np.testing.assert_array_equal(path, reference[0])
         np.testing.assert_allclose(log_prob, reference[1], rtol=1e-12)
-    # a model with a policy has two emissions: not fused
+    # a model with a policy: both emissions in the pass, a missing observation among them
     model = fd.load_model("models/paper_synthetic.py")
-    sim = fd.simulate(model, "examples/paper_synthetic.truth.json", n=2, T=5, seed=0)
+    sim = fd.simulate(model, "examples/paper_synthetic.truth.json", n=3, T=3000, seed=0)
+    sim["observations"][0, 5] = np.nan
+    sim["lengths"] = np.array([3000, 7, 1])
     truth = Decoder(model, "examples/paper_synthetic.truth.json")
-    assert fused_viterbi(truth, truth.data(sim)) is None
+    data = truth.data(sim)
+    reference = inf._viterbi(truth.chain(data))
+    for split_min in (1000, 10**9):
+        path, log_prob = fused_viterbi(truth, data, split_min=split_min)
+        np.testing.assert_array_equal(path, reference[0])
+        np.testing.assert_allclose(log_prob, reference[1], rtol=1e-12)
+    # a mixture policy cannot be fused: the array route
+    short = {k: v[:, :20] for k, v in sim.items() if k != "lengths"}
+    mixed = fd.fit("models/paper_synthetic_mixture.py", short, restarts=1, max_iter=3,
+                   moves=False).decoder()
+    assert fused_viterbi(mixed, mixed.data(short)) is None
 
 
 def test_without_numba_the_numpy_path_gives_the_same_decoding(monkeypatch):
