@@ -289,7 +289,7 @@ class DataPart:
         passes = [FusedEmission(**e.fused_kernel(pe, values, c), log_term=tilt,
                                 weighted=e.weighted)
                   for e, pe, c, tilt in zip(emissions, params["emissions"], centres,
-                                            tilts, strict=False)]
+                                            tilts[:len(emissions)], strict=True)]
         A, index = self.p.transition.indexed(params["transition"], values)
         results = fused_passes(passes, self.p.lengths, log_p0, A, index,
                                weights=w if any(e.weighted for e in emissions) else None,
