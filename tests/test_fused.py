@@ -409,54 +409,53 @@ def test_impossible_state_counts_zero_in_expected():
 # ---- several emissions in one pass ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("missing", [False, True])
-def test_several_emissions_one_weighted(missing):
-    """An observation and a reward-weighted policy in one pass (as the paper's POMDP):
-    the log emission is log f_obs + w_t (log f_pol + tilt), and the policy's occupancy and
-    statistics carry w_t, as the numpy path's w q does. Missing values in one stream only
-    (not dense), or none (dense); a depart term and tilts on both."""
-    rng = np.random.default_rng(12)
+def _check_several(names, weighted, missing, seed):
+    """Emissions `names` (of PROBLEMS) in one pass against the numpy path: the log
+    emission is the sum over emissions of log f + tilt, times w_t for a weighted one, plus
+    the depart term; a weighted emission's occupancy and statistics carry w_t, as the
+    numpy path's w q does. `missing`: each emission's own missing rows (not dense), else
+    none (dense)."""
+    rng = np.random.default_rng(seed)
     lengths = np.array([9, 0, 1, 6, 2, 9, 4])
     n, T, K, M = len(lengths), 9, 3, 2
-    obs_fam, xo, values, _ = normal_fixed(rng, n, T, K)
-    pol_fam, xa, _, pol_params = normal_free(rng, n, T, K)
-    xa = np.where(np.isnan(xa), 0.5, xa)  # every action recorded
-    if not missing:
-        xo = np.where(np.isnan(xo), 0.5, xo)
+    values = np.arange(1.0, K + 1)
+    mask = np.arange(T)[None, :] < lengths[:, None]
+    emissions, passes = [], []
+    for name, weigh in zip(names, weighted, strict=True):
+        fam, x, _, params = PROBLEMS[name](rng, n, T, K)
+        if not missing:
+            x = np.where(np.isnan(x), np.nanmin(x), x)
+        centres = 3.0 + rng.normal(size=(K, fam.width)) if (
+            fam.mstep is not None and fam.mstep.centred) else None
+        tilt = -rng.uniform(0.1, 2.0, K)
+        emissions.append((fam, FamilyEmission(fam, x, mask, weigh), params, centres, tilt))
+        passes.append(fb_fused.FusedEmission(
+            x=x, **fused.fused_kernel(fam, values, params, centres), log_term=tilt,
+            weighted=weigh))
     w = rng.uniform(0.2, 2.0, (n, T))
     log_p0 = np.log(_stochastic(rng, K))
     A = _stochastic(rng, (M, K, K))
     index = rng.integers(0, M, size=(n, T))
-    tilt_o, tilt_a, depart = (-rng.uniform(0.1, 2.0, K) for _ in range(3))
-    centres = 3.0 + rng.normal(size=(K, 1)) if pol_fam.mstep.centred else None
+    depart = -rng.uniform(0.1, 2.0, K)
+    got = fb_fused.fused_passes(passes, lengths, log_p0, A, index,
+                                weights=w if any(weighted) else None, depart_term=depart,
+                                return_q=True)
 
-    passes = [fb_fused.FusedEmission(x=xo, **fused.fused_kernel(obs_fam, values, {}),
-                                     log_term=tilt_o),
-              fb_fused.FusedEmission(x=xa, **fused.fused_kernel(pol_fam, values, pol_params,
-                                                                centres),
-                                     log_term=tilt_a, weighted=True)]
-    got = fb_fused.fused_passes(passes, lengths, log_p0, A, index, weights=w,
-                                depart_term=depart, return_q=True)
-
-    mask = np.arange(T)[None, :] < lengths[:, None]
-    eo = FamilyEmission(obs_fam, xo, mask, False)
-    ea = FamilyEmission(pol_fam, xa, mask, True)
-    lf_o, lf_a = eo.log_density({}, values), ea.log_density(pol_params, values)
     departs = np.arange(T)[None, :] < (lengths - 1)[:, None]
-    log_e = (lf_o + eo.observed[..., None] * tilt_o
-             + w[..., None] * (lf_a + ea.observed[..., None] * tilt_a)
-             + departs[..., None] * depart)
-
-    def transition(t0, t1):
-        return A[index[:, t0:t1]]
-
+    log_e = departs[..., None] * depart
+    lfs = []
+    for (_, e, params, _, tilt), weigh in zip(emissions, weighted, strict=True):
+        lf = e.log_density(params, values)
+        lfs.append(lf)
+        term = lf + e.observed[..., None] * tilt
+        log_e = log_e + (w[..., None] * term if weigh else term)
     counts = np.zeros((M, K, K))
 
     def accumulate(t0, t1, xi):
         counts[...] += np.einsum("nla,nlij->aij", index[:, t0:t1, None] == np.arange(M), xi)
 
-    q, log_z = forward_backward(log_e, log_p0, transition, lengths, accumulate)
-    wq = q * w[..., None]
+    q, log_z = forward_backward(log_e, log_p0, lambda t0, t1: A[index[:, t0:t1]], lengths,
+                                accumulate)
     for r in got:  # the shared sums, the same in each emission's result
         close(r.log_z, log_z)
         close(r.q, q)
@@ -464,18 +463,34 @@ def test_several_emissions_one_weighted(missing):
         close(r.first, q[:, 0].sum(axis=0))
         close(r.counts, counts)
         assert r.expected == pytest.approx(float(np.sum(q * log_e)), rel=RTOL)
-    ro, ra = got
-    close(ro.observed_occupancy, q[eo.observed].sum(axis=0))
-    close(ra.observed_occupancy, wq[ea.observed].sum(axis=0))
-    assert ro.stats.sum() == pytest.approx(float(np.sum(q * lf_o)), rel=RTOL)
-    n_m = fused.fused_functions(pol_fam).n_mstep_stats
-    for mine, theirs in zip(ra.stats[:n_m],
-                            pol_fam.mstep.statistics(ea.x, wq[ea.observed], values, centres),
-                            strict=True):
-        close(mine, theirs)
-    # E_q[w log f_pol] from the sums, as the criterion takes it
-    assert fused.expected_log_density(pol_fam, ra, values, centres, pol_params) == \
-        pytest.approx(float(np.sum(wq * lf_a)), rel=RTOL)
+    for r, (fam, e, params, centres, _), lf, weigh in zip(got, emissions, lfs, weighted,
+                                                         strict=True):
+        g = q * w[..., None] if weigh else q
+        close(r.observed_occupancy, g[e.observed].sum(axis=0))
+        # E_q[(w) log f] from the sums, as the criterion takes it
+        assert fused.expected_log_density(fam, r, values, centres, params) == \
+            pytest.approx(float(np.sum(g * lf)), rel=RTOL)
+        if fam.mstep is None:
+            continue
+        n_m = fused.fused_functions(fam).n_mstep_stats
+        for mine, theirs in zip(r.stats[:n_m],
+                                fam.mstep.statistics(e.x, g[e.observed], values, centres),
+                                strict=True):
+            close(mine, theirs)
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_several_emissions_one_weighted(missing):
+    """An observation and a reward-weighted policy (as the paper's POMDP: an observation
+    without free parameters, a Gaussian policy)."""
+    _check_several(["normal fixed", "normal (gaussian_hmm.py)"], [False, True], missing, 12)
+
+
+def test_three_emissions():
+    """Three streams, the middle one weighted: every emission's statistics at its own
+    offset of the accumulator, widths 1, 2 and 1."""
+    _check_several(["categorical", "normal 2-d", "poisson (user family)"],
+                   [False, True, False], True, 14)
 
 
 def test_several_emissions_check_their_inputs():
