@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import fabdsl as fd
 from fabdsl.compiler.dynamics import nearest_ranks
@@ -100,6 +102,26 @@ def test_nearest_rank_patterns_equal_direct_ranks():
     assert trans.patterns(values)[0] is ranks and trans._patterns[0] is ranks
     A, _ = trans.indexed({"probs": np.array([0.5, 0.2, 0.15, 0.1, 0.05])}, values)
     np.testing.assert_allclose(A.sum(axis=-1), 1.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(-20, 20), min_size=1, max_size=9, unique=True),
+       st.integers(0, 2**31 - 1), st.sampled_from([1.0, 0.5, 0.1, 1e-3]))
+def test_nearest_rank_patterns_by_intervals_are_the_direct_ranks(ints, seed, grain):
+    """Each step's rank matrix, found by the targets' intervals between the values'
+    midpoints with one step ranked per distinct tuple, is its own `nearest_ranks`: random
+    values (unsorted, scaled), actions on a grid that lands on midpoints (ties) or between
+    them, far out of range."""
+    numpy_engine, _ = engines("nearest-rank")
+    trans = numpy_engine.p.transition
+    rng = np.random.default_rng(seed)
+    n, T = trans.prev_actions.shape[:2]
+    trans.prev_actions = np.round(rng.normal(0, 8, size=(n, T, 1)) / grain) * grain * 0.37
+    trans._patterns_seen.clear()
+    values = np.array(ints, dtype=float) * 0.37
+    ranks, index = trans._find_patterns(values)
+    direct = nearest_ranks(values, values[None, None, :] + trans.prev_actions)
+    np.testing.assert_array_equal(ranks[index[:, 1:]], direct[:, 1:])
 
 
 def test_nearest_rank_patterns_of_a_subset_equal_those_from_the_data():

@@ -295,11 +295,10 @@ class NearestRankTransition(SteppedTransition):
         index = np.zeros((n, T), dtype=np.int64)
         seen: dict[bytes, int] = {}
         stack = []
-        step = max(1, 2**22 // max(1, n * K * K))
-        for t0 in range(1, T, step):
-            t1 = min(T, t0 + step)
-            ranks = self._ranks_from(values, self.prev_actions[:, t0:t1]).astype(np.uint8)
-            rows = np.ascontiguousarray(ranks.reshape(-1, K * K))
+
+        def number(ranks: np.ndarray) -> np.ndarray:
+            """The global number of each (K', K) rank matrix of `ranks` (m, K', K)."""
+            rows = np.ascontiguousarray(ranks.astype(np.uint8).reshape(-1, K * K))
             codes, first, inverse = np.unique(rows.view(np.dtype((np.void, K * K))),
                                               return_index=True, return_inverse=True)
             local = np.empty(len(codes), dtype=np.int64)
@@ -309,9 +308,51 @@ class NearestRankTransition(SteppedTransition):
                     seen[b] = len(stack)
                     stack.append(rows[at].reshape(K, K))
                 local[u] = seen[b]
-            index[:, t0:t1] = local[inverse.reshape(-1)].reshape(n, t1 - t0)
+            return local[inverse.reshape(-1)]
+
+        step = max(1, 2**22 // max(1, n * K * K))
+        for t0 in range(1, T, step):
+            t1 = min(T, t0 + step)
+            target = self._targets(values, self.prev_actions[:, t0:t1]).reshape(-1, K)
+            index[:, t0:t1] = self._block_patterns(values, target, number).reshape(n, -1)
         ranks = np.array(stack, dtype=np.int64) if stack else np.zeros((1, K, K), np.int64)
         return _canonical(ranks, index)
+
+    @staticmethod
+    def _block_patterns(values, target, number) -> np.ndarray:
+        """`number` of each step's rank matrix, the steps' targets (N, K') given.
+
+        A target's ranks change only where it crosses the midpoint of two state values, so
+        each step's row k' is its interval among the sorted midpoints, and one step of each
+        distinct tuple of intervals stands for all of them: `nearest_ranks` runs on those
+        steps only. A target within rounding of a midpoint (a tie, which `nearest_ranks`
+        breaks towards the smaller value) or not finite is ranked directly, so every step
+        gets exactly its `nearest_ranks`.
+        """
+        K = len(values)
+        ordered = np.sort(values)
+        mids = np.unique(((ordered[:, None] + ordered[None, :]) / 2)[np.triu_indices(K, 1)])
+        if len(mids) >= 255:  # the intervals would not fit a byte: rank every step
+            return number(nearest_ranks(values, target))
+        pos = np.searchsorted(mids, target, side="left")
+        near = ~np.isfinite(target)
+        if len(mids):  # (one state: one interval, no midpoint)
+            tol = 1e-12 * (np.max(np.abs(values)) + np.abs(target))
+            below = mids[np.maximum(pos - 1, 0)]
+            above = mids[np.minimum(pos, len(mids) - 1)]
+            near |= (np.abs(target - below) <= tol) | (np.abs(target - above) <= tol)
+        direct = near.any(axis=1)
+        out = np.empty(len(target), dtype=np.int64)
+        if direct.any():
+            out[direct] = number(nearest_ranks(values, target[direct]))
+        plain = np.flatnonzero(~direct)
+        if len(plain):
+            codes = np.ascontiguousarray(pos[plain].astype(np.uint8))
+            _, first, inverse = np.unique(codes.view(np.dtype((np.void, K))),
+                                          return_index=True, return_inverse=True)
+            found = number(nearest_ranks(values, target[plain[first]]))
+            out[plain] = found[inverse.reshape(-1)]
+        return out
 
     def _from_superset(self, values) -> tuple[np.ndarray, np.ndarray] | None:
         """The patterns of `values` from those of a kept superset, without the data.
@@ -341,12 +382,15 @@ class NearestRankTransition(SteppedTransition):
         ranks, _ = self._patterns
         stats += np.bincount(ranks.ravel(), weights=counts.ravel(), minlength=len(stats))
 
-    def _ranks_from(self, values, actions):
-        """Ranks for actions of shape (..., width): (..., K', K)."""
+    def _targets(self, values, actions):
+        """The target from each state for actions of shape (..., width): (..., K')."""
         acts = [actions[..., j, None] for j in range(actions.shape[-1])]
         shape = actions.shape[:-1] + (len(values),)
-        target = broadcast(self._target(values, *acts), shape)
-        return nearest_ranks(values, target)
+        return broadcast(self._target(values, *acts), shape)
+
+    def _ranks_from(self, values, actions):
+        """Ranks for actions of shape (..., width): (..., K', K)."""
+        return nearest_ranks(values, self._targets(values, actions))
 
     def step_matrices(self, params, values, prev_action, inputs=None) -> np.ndarray:
         """(n, K', K): p(k | k', a) for each row's previous action (n, width)."""
