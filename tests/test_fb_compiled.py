@@ -84,10 +84,14 @@ def test_indexed_equals_numpy(K, M, seed, mode):
 
 
 @pytest.mark.parametrize("M", [1, 2])
-@pytest.mark.parametrize("lengths", [[1300, 257, 1, 512, 513], [1300], [1], [2], [3]])
+@pytest.mark.parametrize("lengths", [[1300, 257, 1, 512, 513, 256, 255], [1300], [1], [2],
+                                     [3]])
 def test_indexed_across_block_boundaries(M, lengths, mode):
     """Lengths past the exp block (256) and the flush interval (512), -inf emissions; one
-    sequence (split between two threads in "threads" mode) of various lengths."""
+    sequence (split between two threads in "threads" mode) of various lengths. A
+    sequence's backward pass reuses the emissions of the forward pass's last block (one
+    block, 256 steps or fewer, holds a whole sequence): lengths on either side of a block
+    boundary check that it reuses the right ones."""
     rng = np.random.default_rng(7 + M)
     T = max(lengths)
     log_e, log_p0, A, index, lengths = _problem(rng, len(lengths), T, 3, M, lengths,

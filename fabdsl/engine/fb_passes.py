@@ -287,12 +287,18 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
 
 
 def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot,
-                    z, lz, bits, shift, vec, lo, la, ls):
+                    z, lz, bits, shift, vec, lo, la, ls, held):
     """Backward over steps m - 1 .. 0 from carry[1] = beta_{m-1}, with their posteriors.
 
     alpha_t is store[t] (from _forward_first). gamma_t = alpha_t * beta_t normalised; for
     t >= 1, with w = e_t * beta_t and b' = A w: xi_t = alpha_{t-1} (x) w * A / Z where
     Z = alpha_{t-1} . b', and beta_{t-1} = b' rescaled to sum 1.
+
+    The blocks are _forward_first's, last first. `held`: the scratch still holds the
+    emissions of the last one, as _forward_first over [0, m) left them on this thread;
+    they are not evaluated again (a whole sequence of up to BLOCK steps is one block: on
+    short sequences this halves the emission work, each step's exponentials are the same
+    values either way).
     """
     K = A.shape[1]
     M = A.shape[0]
@@ -305,9 +311,10 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
     since = 0
     end = m
     while end > 0:
-        t0 = max(0, end - BLOCK)
+        t0 = ((end - 1) // BLOCK) * BLOCK  # the forward pass's block ending at `end`
         nb = end - t0
-        _emissions(src, K, t0, nb, z, lz, bits, shift)
+        if not (held and end == m):
+            _emissions(src, K, t0, nb, z, lz, bits, shift)
         for j in range(nb - 1, -1, -1):
             t = t0 + j
             norm = 0.0
@@ -382,7 +389,7 @@ def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
                                   vec)
         _backward_second(L, L, src, A, row, store, carry, z, lz, bits, shift, vec)
         _backward_first(L, src, A, row, keep, store, carry, pairs, outer[c],
-                        ltot[c], stot[c], z, lz, bits, shift, vec, lo, la, ls)
+                        ltot[c], stot[c], z, lz, bits, shift, vec, lo, la, ls, True)
 
 
 def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
@@ -411,7 +418,7 @@ def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
                                   la, ls)
     else:
         _backward_first(m, src, A, row, keep, store, carry, pairs, outer[1],
-                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls)
+                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls, False)
 
 
 def _chunks(starts, p0, A, AT, index, lengths, pairs, keep, q, scratch, outer, ltot, stot,
