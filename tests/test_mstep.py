@@ -321,3 +321,37 @@ def test_closed_form_normal_is_accurate_far_from_zero():
         sd = np.sqrt(np.sum(w[:, k] * (x[:, 0] - mean) ** 2) / w[:, k].sum())
         assert got["loc"][k, 0] == pytest.approx(mean, rel=1e-12)
         assert got["scale"][k, 0] == pytest.approx(sd, rel=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["normal_free", "normal_at_state", "normal_dim2"])
+@pytest.mark.parametrize("layout", ["C", "F"])
+def test_statistics_equal_their_sums_written_out(kind, layout, families):
+    """Each closed-form statistic S_m[k] = sum_n w_nk h_m(x_n - c_k, v_k), summed here one
+    state and row at a time; over blocks of rows (`chunk`) too, and with the weights in
+    either layout (a mixture's are the transpose of a state-major array). With
+    ``data_free=False`` the statistics without the data are left to `solve` (None)."""
+    fam = families[kind]
+    ms = fam.mstep
+    rng = np.random.default_rng(sum(map(ord, kind + layout)))
+    x, weights = data_for(kind, rng)
+    weights = np.asarray(weights, order=layout)
+    centres = rng.normal(size=(len(VALUES), fam.width)) if ms.centred else None
+    c = centres if ms.centred else np.zeros((len(VALUES), fam.width))
+    want = []
+    for fn, _, _ in ms._stat_fns:
+        S = np.zeros((len(VALUES), fam.width))
+        for k, v in enumerate(VALUES):
+            for n in range(len(x)):
+                h = np.broadcast_to(np.asarray(fn(x[n] - c[k], v), dtype=float), (fam.width,))
+                S[k] += weights[n, k] * h
+        want.append(S)
+    for chunk in (2**16, 7):
+        got = ms.statistics(x, weights, VALUES, centres, chunk=chunk)
+        for S, ref in zip(got, want, strict=True):
+            np.testing.assert_allclose(S, ref, rtol=1e-12, atol=1e-12)
+        sparse = ms.statistics(x, weights, VALUES, centres, False, chunk=chunk)
+        for S, ref, (_, _, uses_data) in zip(sparse, want, ms._stat_fns, strict=True):
+            if uses_data:
+                np.testing.assert_allclose(S, ref, rtol=1e-12, atol=1e-12)
+            else:
+                assert S is None

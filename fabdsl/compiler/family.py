@@ -560,8 +560,9 @@ class CompiledFamily:
             arr = np.asarray(params[p.name], dtype=float)
             if p.constraint is simplex or p.size is not None:
                 out[p.name] = p.constraint.project(arr, 0.0)
-            else:
-                out[p.name] = p.constraint.project(arr, np.broadcast_to(floor, arr.shape))
+            else:  # the floor at the parameter's shape (broadcast_to costs where it is not)
+                at = floor if np.shape(floor) == arr.shape else np.broadcast_to(floor, arr.shape)
+                out[p.name] = p.constraint.project(arr, at)
         return out
 
     def sample(self, rng: np.random.Generator, values: np.ndarray, rows: dict,

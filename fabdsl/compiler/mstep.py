@@ -14,6 +14,9 @@ so it cancels symbolically wherever it can).
 
 from __future__ import annotations
 
+import functools
+import operator
+
 import numpy as np
 import sympy as sp
 
@@ -64,6 +67,15 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
     return stats, S, objective, roots
 
 
+def _full(value, shape: tuple) -> np.ndarray:
+    """`broadcast` (a lambdified result at the full shape), without numpy's broadcast_to
+    where the value is a float array of that shape already (a few us a call, a dozen
+    calls an M-step)."""
+    if type(value) is np.ndarray and value.shape == shape and value.dtype == np.float64:
+        return value
+    return broadcast(value, shape)
+
+
 class ClosedFormMStep:
     """Evaluate the solved roots from weighted sufficient statistics."""
 
@@ -88,28 +100,41 @@ class ClosedFormMStep:
             return self.statistics(x, weights, values, *args)
         raise ValueError(f"closed-form M-step: unknown sum {name!r}")
 
-    def statistics(self, x, weights, values, centres=None, chunk: int = 2**16):
+    def statistics(self, x, weights, values, centres=None, data_free: bool = True,
+                   chunk: int = 2**16):
         """S_m = sum_n weights[n, k] h_m(x_n - c_k, v_k), each (K, width).
 
+        With `data_free` False, None in place of each statistic h(v_k) without the data
+        (then h(v_k) sum_n weights[n, k]: `solve` forms it from the weights' total it has).
         Summed over blocks of `chunk` rows: the (rows, K, width) temporaries of h stay
         bounded on long data."""
         if len(x) > chunk:
             parts = [self.statistics(x[i : i + chunk], weights[i : i + chunk], values, centres,
-                                     chunk) for i in range(0, len(x), chunk)]
-            return [np.sum(ps, axis=0) for ps in zip(*parts, strict=True)]
+                                     data_free, chunk) for i in range(0, len(x), chunk)]
+            return [None if ps[0] is None else np.sum(ps, axis=0)
+                    for ps in zip(*parts, strict=True)]
         N, K = weights.shape
         width = x.shape[1]
         shape = (K, N, width)  # state-major: numpy's inner loops run over the rows
         y = x[None] - centres[:, None, :] if self.centred else x[None]
         total = None
+        by_state = None  # weights (K, 1, N), state-major like h
         out = []
         for fn, uses_state, uses_data in self._stat_fns:
             if not uses_data:  # h(v_k) sum_n w_nk: no pass over the rows
+                if not data_free:
+                    out.append(None)
+                    continue
                 total = column_sums(weights) if total is None else total
                 out.append(broadcast(fn(0.0, values[:, None]), (K, width)) * total[:, None])
             elif uses_state or self.centred:
-                h = broadcast(fn(y, values[:, None, None]), shape)
-                out.append(np.einsum("knw,nk->kw", h, weights))
+                h = _full(fn(y, values[:, None, None]), shape)
+                if by_state is None:
+                    # one transposed copy for all such statistics, then a BLAS product per
+                    # state: 2.5 times faster than einsum over the (N, K) weights' strides
+                    # (12 000 x 8: 45 + 16 us per statistic, against 60)
+                    by_state = np.ascontiguousarray(weights.T)[:, None, :]
+                out.append(np.matmul(by_state, h)[:, 0, :])
             else:
                 h = broadcast(fn(x, 0.0), (N, width))
                 out.append(weights.T @ h)
@@ -133,17 +158,24 @@ class ClosedFormMStep:
             with np.errstate(invalid="ignore", divide="ignore"):
                 centres = np.where(total[:, None] > 0,
                                    wx / np.where(total > 0, total, 1.0)[:, None], 0.0)
-        S_vals = reduce("statistics", centres)
+            # the statistics without the data come from `total` here: the parts do not sum
+            # the weights a second time
+            S_vals = reduce("statistics", centres, False)
+            S_vals = [_full(fn(0.0, values[:, None]), shape) * total[:, None]
+                      if S is None else S
+                      for S, (fn, _, _) in zip(S_vals, self._stat_fns, strict=True)]
+        else:
+            S_vals = reduce("statistics", centres)
         sv = values[:, None]
+        floor = np.broadcast_to(np.asarray(floor, dtype=float), shape)  # once, not per root
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
         with np.errstate(all="ignore"):
             for root_fn in self._root_fns:
-                raw = [broadcast(v, shape).astype(float)
-                       for v in root_fn(*S_vals, sv, centres)]
+                raw = [_full(v, shape).astype(float) for v in root_fn(*S_vals, sv, centres)]
                 cand = fam.symbol_arrays(fam.project(fam.params_from_symbols(raw), floor))
-                ok = np.all([np.isfinite(c) for c in cand], axis=0)
-                obj = broadcast(self._objective_fn(*S_vals, sv, centres, *cand), shape)
+                ok = functools.reduce(operator.and_, [np.isfinite(c) for c in cand])
+                obj = _full(self._objective_fn(*S_vals, sv, centres, *cand), shape)
                 take = ok & np.isfinite(obj) & (obj > best_obj)
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)
