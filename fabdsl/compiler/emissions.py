@@ -84,7 +84,8 @@ class FamilyEmission(ObservedRows, Emission):
         if not self.fam.free and self._fixed_cache[0] == key:
             return self._fixed_cache[1]  # a known density changes only with the state set
         n, T = self.observed.shape
-        out = np.zeros((n, T, len(values)))
+        # every row is written below where every step is observed: no zeros to write first
+        out = (np.empty if self._all else np.zeros)((n, T, len(values)))
         rows = out.reshape(n * T, len(values))
         for i in range(0, len(self.x), CHUNK):  # bounded temporaries on long data
             block = self.fam.log_density(self.x[i : i + CHUNK], values, params)

@@ -147,7 +147,8 @@ def forward_backward_indexed(
     lengths = fb_driver.checked_lengths(lengths, n, T)
     A, index = fb_driver.checked_transitions(A, index, lengths, K, n, T)
 
-    q = np.zeros((n, T, K))  # calloc: rows beyond the lengths stay zero, untouched
+    # rows beyond the lengths stay zero, untouched by the kernel; it writes every other row
+    q = (np.empty if n == 0 or lengths.min() == T else np.zeros)((n, T, K))
     log_z, outer, _, _ = fb_driver.run(entry, (log_e,), np.exp(log_p0), A, index, lengths,
                                        bool(pair_counts), q, ((0, K), (0, 1, K)))
     return q, log_z, (A * outer if pair_counts else None)

@@ -287,7 +287,7 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
 
 
 def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot,
-                    z, lz, bits, shift, vec, lo, la, ls, held):
+                    z, lz, bits, shift, vec, lo, la, ls, held, since):
     """Backward over steps m - 1 .. 0 from carry[1] = beta_{m-1}, with their posteriors.
 
     alpha_t is store[t] (from _forward_first). gamma_t = alpha_t * beta_t normalised; for
@@ -299,6 +299,9 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
     they are not evaluated again (a whole sequence of up to BLOCK steps is one block: on
     short sequences this halves the emission work, each step's exponentials are the same
     values either way).
+
+    `since`: steps in the short-range accumulators lo, la, ls since their last flush; the
+    count after this pass is returned, and the caller flushes them at its end.
     """
     K = A.shape[1]
     M = A.shape[0]
@@ -308,7 +311,6 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
     g = vec[5]
     for k in range(K):
         beta[k] = carry[1, k]
-    since = 0
     end = m
     while end > 0:
         t0 = ((end - 1) // BLOCK) * BLOCK  # the forward pass's block ending at `end`
@@ -353,7 +355,7 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
                 _flush_all(lo, outer, la, ltot, ls, stot)
                 since = 0
         end = t0
-    _flush_all(lo, outer, la, ltot, ls, stot)
+    return since
 
 
 def _scratch(K, M, ltot, stot):
@@ -369,14 +371,19 @@ def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
     """The sequences of chunk c in turn on one thread, into outer[c], ltot[c], stot[c].
 
     Each runs the phases with m = L: the plain forward pass, then the backward pass with
-    the posteriors. The alpha store is q[i] when q is kept, else scratch[slot], one per
-    thread (not per chunk: there are several chunks per thread, and the store is the one
-    array of length T).
+    the posteriors (the second backward phase has no steps then: beta_{L-1} = 1). The
+    alpha store is q[i] when q is kept, else scratch[slot], one per thread (not per chunk:
+    there are several chunks per thread, and the store is the one array of length T).
+    The short-range accumulators are flushed every FLUSH steps across the chunk's
+    sequences and once at its end, not at the end of each sequence: with many short
+    sequences, each call and flush was a fifth of the kernel (400 x 30, K = 8).
     """
     K = A.shape[1]
     M = A.shape[0]
     z, lz, bits, shift, vec, lo, la, ls = _scratch(K, M, ltot, stot)
     carry = np.empty((2, K))
+    outer_c, ltot_c, stot_c = outer[c], ltot[c], stot[c]
+    since = 0
     for i in range(starts[c], starts[c + 1]):
         L = lengths[i]
         if L == 0:
@@ -387,9 +394,12 @@ def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
         store = q[i] if keep else scratch[slot]
         log_z[i] = _forward_first(L, src, p0, AT, row, store, carry, z, lz, bits, shift,
                                   vec)
-        _backward_second(L, L, src, A, row, store, carry, z, lz, bits, shift, vec)
-        _backward_first(L, src, A, row, keep, store, carry, pairs, outer[c],
-                        ltot[c], stot[c], z, lz, bits, shift, vec, lo, la, ls, True)
+        for k in range(K):
+            carry[1, k] = 1.0  # _backward_second over no steps
+        since = _backward_first(L, src, A, row, keep, store, carry, pairs, outer_c,
+                                ltot_c, stot_c, z, lz, bits, shift, vec, lo, la, ls, True,
+                                since)
+    _flush_all(lo, outer_c, la, ltot_c, ls, stot_c)
 
 
 def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
@@ -418,7 +428,8 @@ def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
                                   la, ls)
     else:
         _backward_first(m, src, A, row, keep, store, carry, pairs, outer[1],
-                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls, False)
+                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls, False, 0)
+        _flush_all(lo, outer[1], la, ltot[1], ls, stot[1])
 
 
 def _chunks(starts, p0, A, AT, index, lengths, pairs, keep, q, scratch, outer, ltot, stot,
