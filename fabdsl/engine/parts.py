@@ -74,6 +74,11 @@ class DataPart:
         self.mask = problem.mask
         self.fused = fused_emissions(kernel, len(problem.emissions))
         self._departs = None
+        # each unweighted emission's coefficient (its observed steps, as floats), and per
+        # coefficient array the steps t < prefix where it is 1 if it is 0 beyond (else
+        # None): both fixed for the part, so computed once (`coefficients`, `_tilt`)
+        self._observed = [None] * len(problem.emissions)
+        self._prefix: dict[int, tuple] = {}
         # the last posterior's reward-to-go (a weight refresh asks for it twice: the
         # summary, then the weights) and the last weighted posterior w q an M-step's
         # sums read (each of its sums asks again); keyed by the arrays themselves, which
@@ -150,7 +155,8 @@ class DataPart:
     def coefficients(self, w, n_terms: int) -> list[np.ndarray]:
         """(n, T) coefficient of each penalty term: the steps it explains and how they count
         (1 for an observation family, w for a policy, [t < T_i - 1] for the transition)."""
-        coefs = [e.observed * (w if e.weighted else 1.0) for e in self.p.emissions]
+        coefs = [e.observed * w if e.weighted else self._observed_of(i)
+                 for i, e in enumerate(self.p.emissions)]
         if n_terms > len(coefs):  # the transition rows: steps that depart a state
             if self._departs is None:
                 T = self.mask.shape[1]
@@ -158,6 +164,11 @@ class DataPart:
                                  < (self.p.lengths - 1)[:, None]).astype(float)
             coefs.append(self._departs)
         return coefs[:n_terms]
+
+    def _observed_of(self, i: int) -> np.ndarray:
+        if self._observed[i] is None:
+            self._observed[i] = self.p.emissions[i].observed.astype(float)
+        return self._observed[i]
 
     def occupancies(self, q, w, dims: list) -> list[np.ndarray]:
         """(K,) sum of coef q for each penalty term whose D `dims` has a positive entry;
@@ -274,8 +285,48 @@ class DataPart:
         log_e = self.combine(logs, w, writable=True)
         coefs = self.coefficients(w, len(terms))
         for i, scale in tilts:
-            log_e -= coefs[i][..., None] * scale
+            self._tilt(log_e, coefs[i], scale)
         return log_e
+
+    def _tilt(self, log_e: np.ndarray, coef: np.ndarray, scale: np.ndarray) -> None:
+        """log_e -= coef[..., None] * scale, in place, with the same bits.
+
+        numpy broadcasts an (n, T, 1) by (K,) product with its inner loop over the K
+        states (110 us at 400 x 30 x 8). A coefficient that is 1 on each row's first
+        steps and 0 beyond (an observation family's on fully observed data, the
+        transition's on sequences of full length) subtracts a tiled scale from each row's
+        run of steps instead (24 us); any other one (a policy's weights) forms the product
+        state-major, with the inner loop over the steps (62 us)."""
+        if not log_e.flags.c_contiguous:  # its reshapes below would be copies
+            log_e -= coef[..., None] * scale
+            return
+        n, T, K = log_e.shape
+        prefix = self._prefix_of(coef)
+        if prefix is not None:
+            if prefix:
+                rows = log_e.reshape(n, T * K)[:, : prefix * K]  # a view: written in place
+                rows -= np.tile(scale, prefix)
+            return
+        product = np.multiply.outer(scale, coef.reshape(-1))  # (K, n T): long inner loop
+        flat = log_e.reshape(n * T, K)
+        flat -= product.T
+
+    def _prefix_of(self, coef: np.ndarray) -> int | None:
+        """P if coef, one of the part's own coefficient arrays (which never change), is 1
+        on the steps t < P of every row and 0 beyond; else None. Found once per array."""
+        if not (coef is self._departs or any(coef is c for c in self._observed)):
+            return None  # a policy's weights: a new array, any values
+        held = self._prefix.get(id(coef))
+        if held is not None and held[0] is coef:
+            return held[1]
+        T = coef.shape[1]
+        found = None
+        for P in (T, T - 1):
+            if P >= 0 and np.all(coef[:, :P] == 1.0) and np.all(coef[:, P:] == 0.0):
+                found = P
+                break
+        self._prefix[id(coef)] = (coef, found)
+        return found
 
     def _fused_estep(self, values, params, log_p0, terms, centres):
         """The E-step of a part whose one emission is evaluated inside the fused pass."""
