@@ -1,7 +1,8 @@
-"""The E-step's emission term: log p* with the FAB factors subtracted in place
-(`DataPart._tilted_log_star`), on its fast paths (a coefficient that is 1 on each row's
-first steps and 0 beyond, a state-major product otherwise), against the formula
-log p* - sum_terms coef[..., None] * scale written out: the same bits."""
+"""The E-step's emission term: log p* (a policy's term times its weight) with the FAB
+factors subtracted in place (`DataPart._tilted_log_star`), on its fast paths (a weight
+repeated over the states; a coefficient that is 1 on each row's first steps and 0
+beyond, a state-major product otherwise), against the formula
+sum_emissions [w] log f - sum_terms coef[..., None] * scale written out: the same bits."""
 
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ def test_tilted_log_star_is_the_formula_to_the_bit(model, lengths, missing):
     logs = [rng.normal(size=(4, 6, K)) for _ in part.p.emissions]
     w = rng.uniform(0.0, 3.0, size=(4, 6)) * part.mask
     terms = _terms(part, rng)
-    want = part.combine(logs, w, writable=True)
+    want = sum(lg * w[..., None] if e.weighted else lg
+               for e, lg in zip(part.p.emissions, logs, strict=True))
     for coef, (_, _, scale) in zip(part.coefficients(w, len(terms)), terms, strict=True):
         want = want - coef[..., None] * scale
     for _ in range(2):  # the second time from the part's kept prefixes

@@ -213,7 +213,7 @@ class DataPart:
         """
         total, owned = None, False
         for e, lg in zip(self.p.emissions, logs, strict=True):
-            term = lg * w[..., None] if e.weighted else lg
+            term = _times_steps(lg, w) if e.weighted else lg
             if total is None:
                 total, owned = term, e.weighted
             elif owned:
@@ -361,7 +361,7 @@ class DataPart:
         what it derives from it, by identity, for the next sum)."""
         held_q, held_w, value = self._weighted
         if held_q is not q or held_w is not w:
-            value = q * w[..., None]
+            value = _times_steps(q, w)
             # kept while small: on long data the product outlives the M-step into the next
             # E-step, memory a fit's peak would pay for
             self._weighted = (q, w, value) if value.size <= KEEP_ENTRIES else (None,) * 3
@@ -397,6 +397,15 @@ class DataPart:
 
     def posterior_array(self, q) -> np.ndarray:
         return _q(q)
+
+
+def _times_steps(a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """a (n, T, K) times w (n, T) per step, a new array: numpy broadcasts w[..., None]
+    with its inner loop over the K states (94 us at 400 x 30 x 8); each step's weight
+    repeated K times, the product is one flat loop (50 us), with the same bits."""
+    if not a.flags.c_contiguous or a.shape[:-1] != w.shape:
+        return a * w[..., None]
+    return (a.reshape(-1) * np.repeat(w.reshape(-1), a.shape[-1])).reshape(a.shape)
 
 
 def pair_sums(q: np.ndarray, logs: list) -> tuple[np.ndarray, np.ndarray]:
