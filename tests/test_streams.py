@@ -147,3 +147,23 @@ def test_the_shipped_speed_example_recovers_its_three_states(tmp_path):
     states = json.loads(out.read_text())["states"]
     got = sorted((round(s["observation"]["loc"]), round(s["correct"]["p"], 1)) for s in states)
     assert got == [(6, 0.5), (6, 0.9), (7, 0.9)]
+
+
+def test_the_fused_kernel_fits_both_streams_in_one_pass():
+    """Both streams' log-densities and statistics inside the one fused pass (a Normal and
+    a Categorical, a few values missing in each): the compiled kernel's fit, to 1e-10."""
+    pytest.importorskip("numba")
+    c = speed_model(4)
+    arrays = fd.simulate(c, TRUTH, n=20, T=40, seed=2)
+    rng = np.random.default_rng(2)
+    arrays["observations"] = np.where(rng.random((20, 40)) < 0.05, np.nan,
+                                      arrays["observations"])
+    arrays["correct"] = np.where(rng.random((20, 40)) < 0.05, np.nan,
+                                 arrays["correct"].astype(float))
+    fits = [fd.fit(c, arrays, kernel=kernel, restarts=1, seed=3, criterion="fic")
+            for kernel in ("compiled", "fused")]
+    assert fits[1].n_states == fits[0].n_states
+    assert fits[1].wfic == pytest.approx(fits[0].wfic, rel=1e-10)
+    for a, b in zip(fits[0].params["emissions"], fits[1].params["emissions"], strict=True):
+        for key in a:
+            np.testing.assert_allclose(b[key], a[key], rtol=1e-8, atol=1e-10)
