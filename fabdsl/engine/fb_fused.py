@@ -208,27 +208,31 @@ def _base(name: str) -> str:
 
 
 class FusedResult(NamedTuple):
-    """What one fused pass returns (sums run over sequences i and steps t < length_i).
+    """What one fused pass returns for one emission (sums run over sequences i and steps
+    t < length_i); `fused_passes` returns one per emission, the pass's shared sums the
+    same objects in each.
 
     Attributes
     ----------
     log_z : (n,) float
         Log normaliser of each sequence (its log-likelihood under the tilted emission).
     expected : float
-        ``sum_{i,t,k} q log e``, log e the tilted log emission the pass used (log-density
-        plus the additive terms); terms with q = 0 count 0. Then the posterior's entropy is
-        ``sum(log_z) - expected - sum_k first_k log p0_k - sum counts log A``.
+        ``sum_{i,t,k} q log e``, log e the tilted log emission the pass used (every
+        emission's log-density plus the additive terms); terms with q = 0 count 0. Then the
+        posterior's entropy is ``sum(log_z) - expected - sum_k first_k log p0_k - sum
+        counts log A``.
     occupancy : (K,) float
         ``sum_{i,t} q[i, t, k]``.
     observed_occupancy : (K,) float
-        The same over observed steps only (N_k of an observation family's penalty).
+        The same over the emission's observed steps only, each weighted by w_t for a
+        weighted emission (N_k of an observation family's penalty, W_k of a policy's).
     first : (K,) float
         ``sum_i q[i, 0, k]``.
     counts : (M, K, K) float or None
         Expected transition counts by matrix, as ``forward_backward_indexed`` returns them.
     stats : (n_stats, K, width) float
-        ``stats[m, k, w] = sum over observed steps of q[i, t, k] h_m``, as accumulated by the
-        statistics function.
+        ``stats[m, k, w] = sum over observed steps of q[i, t, k] h_m`` (times w_t for a
+        weighted emission), as accumulated by the emission's statistics function.
     q : (n, T, K) float or None
         The posterior marginals (zero beyond each length), if requested.
     """
