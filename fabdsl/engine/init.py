@@ -22,10 +22,21 @@ _M2 = np.uint64(0x94D049BB133111EB)
 
 def _mix(z: np.ndarray) -> np.ndarray:
     """The splitmix64 finaliser on a uint64 array (wrapping arithmetic)."""
-    z = z + _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * _M1
-    z = (z ^ (z >> np.uint64(27))) * _M2
-    return z ^ (z >> np.uint64(31))
+    return _mix_into(np.array(z, dtype=np.uint64))
+
+
+def _mix_into(z: np.ndarray) -> np.ndarray:
+    """`_mix` in place on a uint64 array of its own (one temporary, not five: the
+    (n, T, K) draws of a long data set)."""
+    t = np.empty_like(z)
+    z += _GOLDEN
+    for shift, factor in ((30, _M1), (27, _M2)):
+        np.right_shift(z, np.uint64(shift), out=t)
+        z ^= t
+        z *= factor
+    np.right_shift(z, np.uint64(31), out=t)
+    z ^= t
+    return z
 
 
 def sub_key(key: int, stream: int) -> int:
@@ -42,11 +53,17 @@ def step_hashes(key: int, first_sequence: int, n: int, T: int) -> np.ndarray:
 
 def dirichlet_noise(key: int, first_sequence: int, n: int, T: int, K: int) -> np.ndarray:
     """(n, T, K) rows drawn from Dirichlet(1, ..., 1): normalised standard exponentials."""
-    h = _mix(step_hashes(key, first_sequence, n, T)[..., None]
-             ^ np.arange(K, dtype=np.uint64))
-    u = ((h >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0**-53  # in (0, 1)
-    e = -np.log(u)
-    return e / e.sum(axis=-1, keepdims=True)
+    h = _mix_into(step_hashes(key, first_sequence, n, T)[..., None]
+                  ^ np.arange(K, dtype=np.uint64))
+    h >>= np.uint64(11)
+    e = h.astype(np.float64)
+    del h
+    e += 0.5
+    e *= 2.0**-53  # u in (0, 1)
+    np.log(e, out=e)
+    np.negative(e, out=e)
+    e /= e.sum(axis=-1, keepdims=True)
+    return e
 
 
 def step_features(problem) -> np.ndarray:
