@@ -82,16 +82,6 @@ def _module(sources: tuple[str, ...]):
         return _modules[sources]
 
 
-def _columns(model, dataset) -> list:
-    """(family, data column) of each emission, in the engine's order: the observation,
-    the policy, the further streams (`fabdsl.compiler.model.BoundModel`)."""
-    out = [(model.observation, dataset.observations)]
-    if model.policy is not None:
-        out.append((model.policy, dataset.actions))
-    out += [(fam, dataset.streams.get(fam.variable.key)) for fam in model.streams]
-    return out
-
-
 def fused_viterbi(decoder, dataset, split_min: int | None = None):
     """`(path, log_prob)` as `Decoder.viterbi` gives them, evaluated in the fused pass; None
     when the model cannot take it (a family the fused kernel cannot evaluate, such as a
@@ -100,14 +90,14 @@ def fused_viterbi(decoder, dataset, split_min: int | None = None):
 
     if not kern.numba_available():
         return None
-    columns = _columns(decoder.model, dataset)
-    fused = [None if x is None or getattr(fam, "covariates", None)
-             else try_fused_functions(fam) for fam, x in columns]
+    columns = decoder.model.emission_columns(dataset)
+    fused = [None if getattr(fam, "covariates", None) else try_fused_functions(fam)
+             for fam, _, _ in columns]
     if any(f is None for f in fused):
         return None
     values, params = decoder.state_values, decoder.params
     arrays = []
-    for (fam, x), f, pe in zip(columns, fused, params["emissions"], strict=True):
+    for (fam, x, _), f, pe in zip(columns, fused, params["emissions"], strict=True):
         xs = np.ascontiguousarray(x, dtype=np.float64)
         if xs.ndim == 2:
             xs = xs[..., None]

@@ -66,9 +66,9 @@ def test_tilt_of_a_one_step_sequence_and_a_strided_array():
     assert not departs.any()
     log_e = rng.normal(size=(3, 1, 4))
     want = log_e.copy()
-    part._tilt(log_e, departs, scale)
+    part._tilt(log_e, departs, scale, part._fixed(1)[1])
     np.testing.assert_array_equal(log_e, want)
     strided = np.asfortranarray(rng.normal(size=(3, 1, 4)))
     want = strided - part.coefficients(np.ones((3, 1)), 1)[0][..., None] * scale
-    part._tilt(strided, part.coefficients(np.ones((3, 1)), 1)[0], scale)
+    part._tilt(strided, part.coefficients(np.ones((3, 1)), 1)[0], scale, part._fixed(0)[1])
     np.testing.assert_array_equal(strided, want)

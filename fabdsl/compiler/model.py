@@ -199,6 +199,15 @@ class CompiledModel:
     def bind(self, data: Dataset) -> BoundModel:
         return BoundModel(self, data)
 
+    def emission_columns(self, data: Dataset) -> list[tuple]:
+        """(family, data column (n, T, width), weighted) of each emission, in the engine's
+        order: the observation, the policy (reward-weighted), the further streams."""
+        out = [(self.observation, data.observations, False)]
+        if self.policy is not None:
+            out.append((self.policy, data.actions, True))
+        out += [(fam, _stream_of(data, fam.variable.key), False) for fam in self.streams]
+        return out
+
     def describe(self) -> str:
         """What `fabdsl check` prints."""
         d = self.declaration
@@ -252,13 +261,8 @@ class BoundModel:
         self.values = compiled.values
         self.lengths = data.lengths
         self.mask = data.mask
-        emissions = [compiled.observation.bind(data.observations, self.mask, False, data)]
-        if compiled.policy is not None:
-            emissions.append(compiled.policy.bind(data.actions, self.mask, True, data))
-        for fam in compiled.streams:
-            emissions.append(fam.bind(_stream_of(data, fam.variable.key), self.mask, False,
-                                      data))
-        self.emissions = emissions
+        self.emissions = [fam.bind(x, self.mask, weighted, data)
+                          for fam, x, weighted in compiled.emission_columns(data)]
         self.transition = compiled.transition_piece(data)
         self.initial = compiled.initial_piece(data.n_sequences)
         self.discount = compiled.discount

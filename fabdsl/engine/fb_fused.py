@@ -180,28 +180,22 @@ def _entries_for(functions: tuple, layout: Layout) -> fb_driver.Entries:
     with _lock:
         if key in _entries:
             return _entries[key]
-        bound = {f"_{name}{e}": fn for e, pair in enumerate(functions)
-                 for name, fn in zip(("logpdf", "stats"), pair, strict=True) if fn is not None}
-        modules = {name: _file_module(fn) for name, fn in bound.items()}
+        # (the reader's name, the family module's name, the function) of each one bound
+        bound = [(f"_{name}{e}", name, fn) for e, pair in enumerate(functions)
+                 for name, fn in zip(("logpdf", "stats"), pair, strict=True) if fn is not None]
+        modules = [_file_module(fn) for _, _, fn in bound]
         lines = [f"LOG_FLOOR = {LOG_FLOOR!r}"]
-        cached = all(m is not None and getattr(m, _base(name), None) is bound[name]
-                     for name, m in modules.items())
-        if cached:  # cached modules: import their functions by name, keep ours beside them
-            lines += [f"from {modules[name].__name__} import {_base(name)} as {name}"
-                      for name in bound]
-            first = next(iter(modules.values()))
-            directory, namespace = Path(first.__file__).parent, None
+        if all(m is not None and getattr(m, name, None) is fn
+               for m, (_, name, fn) in zip(modules, bound, strict=True)):
+            # cached modules: import their functions by name, keep ours beside them
+            lines += [f"from {m.__name__} import {name} as {alias}"
+                      for m, (alias, name, _) in zip(modules, bound, strict=True)]
+            directory, namespace = Path(modules[0].__file__).parent, None
         else:
-            directory, namespace = None, bound
+            directory, namespace = None, {alias: fn for alias, _, fn in bound}
         reader = "\n\n".join([*lines, _reader_source(layout), f"READER_JIT = {_JIT}\n"])
         found = _entries[key] = fb_driver.entries(reader, directory, namespace)
         return found
-
-
-def _base(name: str) -> str:
-    """The generated family module's name of a reader's function: ``_logpdf1`` ->
-    ``logpdf``."""
-    return name.lstrip("_").rstrip("0123456789")
 
 
 # --- public API ------------------------------------------------------------------------------
@@ -320,8 +314,20 @@ class FusedEmission:
     weighted: bool = False
 
 
-def _checked(em: FusedEmission, K: int, n: int, T: int, where: str):
-    """(x (n, T, width), coef, stats or None, stat_coef, n_stats, log term, present)."""
+class _Checked(NamedTuple):
+    """One emission's arrays as the reader takes them."""
+
+    x: np.ndarray  # (n, T, width)
+    coef: np.ndarray
+    stats: Callable | None
+    stat_coef: np.ndarray
+    n_stats: int
+    log_term: np.ndarray  # (K,)
+    observed: np.ndarray  # (n, T) bool: rows explained and present
+
+
+def _checked(em: FusedEmission, K: int, n: int, T: int, where: str) -> _Checked:
+    """`em`'s arrays checked against the pass's (n, T) and K; ValueError otherwise."""
     x = np.asarray(em.x, dtype=np.float64)
     if x.ndim == 2:
         x = x[..., None]
@@ -351,8 +357,8 @@ def _checked(em: FusedEmission, K: int, n: int, T: int, where: str):
         if observed.shape != (n, T):
             raise ValueError(f"{where}observed needs shape ({n}, {T}), got {observed.shape}")
         present &= observed
-    return (x, coef, stats, stat_coef, n_stats, _vector(em.log_term, K, f"{where}log_term"),
-            np.ascontiguousarray(present))
+    return _Checked(x, coef, stats, stat_coef, n_stats,
+                    _vector(em.log_term, K, f"{where}log_term"), np.ascontiguousarray(present))
 
 
 def fused_passes(
@@ -432,7 +438,7 @@ def fused_passes(
     A, index = fb_driver.checked_transitions(A, index, lengths, K, n, T)
     dterm = _vector(depart_term, K, "depart_term")
     layout = Layout(tuple(bool(em.weighted) for em in emissions),
-                    tuple(c[4] for c in checked))
+                    tuple(c.n_stats for c in checked))
     if any(layout.weighted):
         if weights is None:
             raise ValueError("a weighted emission needs the step weights")
@@ -442,15 +448,15 @@ def fused_passes(
     else:
         w = np.zeros((n, 1))  # never read
     within = np.arange(T)[None, :] < lengths[:, None]
-    dense = np.ones(n, dtype=bool) & (not dterm.any())
+    dense = np.full(n, not dterm.any())
     for c in checked:
-        dense &= ~(within & ~c[6]).any(axis=1)
+        dense &= ~(within & ~c.observed).any(axis=1)
 
-    functions = tuple((em.logpdf, c[2]) for em, c in zip(emissions, checked, strict=True))
+    functions = tuple((em.logpdf, c.stats) for em, c in zip(emissions, checked, strict=True))
     entry = _entries_for(functions, layout)
-    data = tuple(a for x, coef, _, scoef, _, oterm, obs in checked
-                 for a in (x, obs, coef, oterm, scoef)) + (w, dense, dterm)
-    width = max(c[0].shape[2] for c in checked)
+    data = tuple(a for c in checked
+                 for a in (c.x, c.observed, c.coef, c.log_term, c.stat_coef)) + (w, dense, dterm)
+    width = max(c.x.shape[2] for c in checked)
     q = np.zeros((n, T, K)) if return_q else None
     log_z, outer, la, st = fb_driver.run(entry, data, np.exp(log_p0), A, index, lengths,
                                          bool(pair_counts), q,
@@ -460,7 +466,7 @@ def fused_passes(
     expected = float(la[2].sum())
     out = []
     for e, (c, off) in enumerate(zip(checked, layout.offsets, strict=True)):
-        rows = st[off:off + c[4], : c[0].shape[2]]
+        rows = st[off:off + c.n_stats, : c.x.shape[2]]
         out.append(FusedResult(log_z=log_z, expected=expected, occupancy=la[1],
                                observed_occupancy=la[3 + e], first=la[0], counts=counts,
                                stats=np.ascontiguousarray(rows.transpose(0, 2, 1)),

@@ -74,12 +74,8 @@ class DataPart:
         self.first_sequence = first_sequence
         self.mask = problem.mask
         self.fused = fused_emissions(kernel, len(problem.emissions))
-        self._departs = None
-        # each unweighted emission's coefficient (its observed steps, as floats), and per
-        # coefficient array the steps t < prefix where it is 1 if it is 0 beyond (else
-        # None): both fixed for the part, so computed once (`coefficients`, `_tilt`)
-        self._observed = [None] * len(problem.emissions)
-        self._prefix: dict[int, tuple] = {}
+        # the penalty terms' coefficients that never change (`_fixed`), found once
+        self._fixed_terms: list = [None] * (len(problem.emissions) + 1)
         # the last posterior's reward-to-go (a weight refresh asks for it twice: the
         # summary, then the weights) and the last weighted posterior w q an M-step's
         # sums read (each of its sums asks again); keyed by the arrays themselves, which
@@ -156,20 +152,28 @@ class DataPart:
     def coefficients(self, w, n_terms: int) -> list[np.ndarray]:
         """(n, T) coefficient of each penalty term: the steps it explains and how they count
         (1 for an observation family, w for a policy, [t < T_i - 1] for the transition)."""
-        coefs = [e.observed * w if e.weighted else self._observed_of(i)
+        coefs = [e.observed * w if e.weighted else self._fixed(i)[0]
                  for i, e in enumerate(self.p.emissions)]
         if n_terms > len(coefs):  # the transition rows: steps that depart a state
-            if self._departs is None:
-                T = self.mask.shape[1]
-                self._departs = (np.arange(T)[None, :]
-                                 < (self.p.lengths - 1)[:, None]).astype(float)
-            coefs.append(self._departs)
+            coefs.append(self._fixed(len(coefs))[0])
         return coefs[:n_terms]
 
-    def _observed_of(self, i: int) -> np.ndarray:
-        if self._observed[i] is None:
-            self._observed[i] = self.p.emissions[i].observed.astype(float)
-        return self._observed[i]
+    def _fixed(self, i: int) -> tuple[np.ndarray, int | None]:
+        """Term i's coefficient when it never changes (an unweighted emission's observed
+        steps; for i = the number of emissions, the transition's departing steps), and P
+        if it is 1 on the steps t < P of every row and 0 beyond (else None, see `_tilt`).
+        Found once per part."""
+        if self._fixed_terms[i] is None:
+            if i < len(self.p.emissions):
+                coef = self.p.emissions[i].observed.astype(float)
+            else:
+                T = self.mask.shape[1]
+                coef = (np.arange(T)[None, :] < (self.p.lengths - 1)[:, None]).astype(float)
+            T = coef.shape[1]
+            prefix = next((P for P in (T, T - 1) if P >= 0 and np.all(coef[:, :P] == 1.0)
+                           and np.all(coef[:, P:] == 0.0)), None)
+            self._fixed_terms[i] = (coef, prefix)
+        return self._fixed_terms[i]
 
     def occupancies(self, q, w, dims: list) -> list[np.ndarray]:
         """(K,) sum of coef q for each penalty term whose D `dims` has a positive entry;
@@ -285,12 +289,17 @@ class DataPart:
             return self.combine(logs, w)
         log_e = self.combine(logs, w, writable=True)
         coefs = self.coefficients(w, len(terms))
+        emissions = self.p.emissions
         for i, scale in tilts:
-            self._tilt(log_e, coefs[i], scale)
+            weighted = i < len(emissions) and emissions[i].weighted
+            self._tilt(log_e, coefs[i], scale, None if weighted else self._fixed(i)[1])
         return log_e
 
-    def _tilt(self, log_e: np.ndarray, coef: np.ndarray, scale: np.ndarray) -> None:
-        """log_e -= coef[..., None] * scale, in place, with the same bits.
+    @staticmethod
+    def _tilt(log_e: np.ndarray, coef: np.ndarray, scale: np.ndarray,
+              prefix: int | None) -> None:
+        """log_e -= coef[..., None] * scale, in place, with the same bits; `prefix` P if
+        coef is 1 on each row's steps t < P and 0 beyond (`_fixed`), else None.
 
         numpy broadcasts an (n, T, 1) by (K,) product with its inner loop over the K
         states (110 us at 400 x 30 x 8). A coefficient that is 1 on each row's first
@@ -302,7 +311,6 @@ class DataPart:
             log_e -= coef[..., None] * scale
             return
         n, T, K = log_e.shape
-        prefix = self._prefix_of(coef)
         if prefix is not None:
             if prefix:
                 rows = log_e.reshape(n, T * K)[:, : prefix * K]  # a view: written in place
@@ -311,23 +319,6 @@ class DataPart:
         product = np.multiply.outer(scale, coef.reshape(-1))  # (K, n T): long inner loop
         flat = log_e.reshape(n * T, K)
         flat -= product.T
-
-    def _prefix_of(self, coef: np.ndarray) -> int | None:
-        """P if coef, one of the part's own coefficient arrays (which never change), is 1
-        on the steps t < P of every row and 0 beyond; else None. Found once per array."""
-        if not (coef is self._departs or any(coef is c for c in self._observed)):
-            return None  # a policy's weights: a new array, any values
-        held = self._prefix.get(id(coef))
-        if held is not None and held[0] is coef:
-            return held[1]
-        T = coef.shape[1]
-        found = None
-        for P in (T, T - 1):
-            if P >= 0 and np.all(coef[:, :P] == 1.0) and np.all(coef[:, P:] == 0.0):
-                found = P
-                break
-        self._prefix[id(coef)] = (coef, found)
-        return found
 
     def _fused_estep(self, values, params, w, log_p0, terms, centres):
         """The E-step of a part whose emissions are all evaluated inside the fused pass."""
