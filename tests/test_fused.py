@@ -486,6 +486,13 @@ def test_several_emissions_one_weighted(missing):
     _check_several(["normal fixed", "normal (gaussian_hmm.py)"], [False, True], missing, 12)
 
 
+def test_weighted_emission_without_free_parameters():
+    """A known policy (no free parameters: its one statistic is the log-density) weighted,
+    after an observation with statistics: the weighted emission's offset, and its E_q[w log f]
+    from the sums."""
+    _check_several(["normal (gaussian_hmm.py)", "normal fixed"], [False, True], True, 15)
+
+
 def test_three_emissions():
     """Three streams, the middle one weighted: every emission's statistics at its own
     offset of the accumulator, widths 1, 2 and 1."""
