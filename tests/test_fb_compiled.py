@@ -26,6 +26,7 @@ def mode(request, monkeypatch):
         if numba.get_num_threads() < 2:
             pytest.skip("one numba thread")
         monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(fb_driver, "ADAPT", False)  # always the threads
     return request.param
 
 
@@ -184,6 +185,7 @@ def test_chunk_starts_partition_the_sequences(n):
 def _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, index, lengths):
     """The threaded kernel and the kernel of a `jobs` worker (serial_only) agree bitwise."""
     monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "ADAPT", False)  # always the threads
     threaded = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
     monkeypatch.setattr(fb_driver, "_SERIAL_ONLY", True)
     serial = fb_compiled.forward_backward_indexed(log_e, log_p0, A, index, lengths)
@@ -223,3 +225,58 @@ def test_a_split_sequence_gives_the_same_bits_on_one_thread(monkeypatch):
     log_p0 = np.log(np.full(K, 1.0 / K))
     lengths = np.array([T])
     _assert_one_thread_as_two(monkeypatch, log_e, log_p0, A, None, lengths)
+
+
+# ---- the threaded or serial mode, chosen by measured time --------------------------------------
+
+
+def test_mode_chooser_follows_the_faster_mode():
+    """Threads first, then the calling thread, each first run unrecorded; then the mode
+    whose recent runs were faster, the other retried every PROBE calls; a slowed mode is
+    left within SAMPLES runs."""
+    chooser = fb_driver.ModeChooser()
+    key = "k"
+    cost = {True: 1.0, False: 2.0}  # threads faster
+    picks = []
+    for _ in range(3 * chooser.PROBE):
+        mode = chooser.pick(key)
+        picks.append(mode)
+        chooser.record(key, mode, cost[mode])
+    probing = 2 * (chooser.SAMPLES + 1)
+    assert picks[:probing] == [True] * (chooser.SAMPLES + 1) + [False] * (chooser.SAMPLES + 1)
+    rest = picks[probing:]
+    # every PROBE-th call tries the slower mode once; the others take the faster
+    calls = range(probing + 1, 3 * chooser.PROBE + 1)
+    assert rest == [call % chooser.PROBE != 0 for call in calls]
+    cost[True] = 10.0  # a busy core: threads now wait
+    after = []
+    for _ in range(chooser.SAMPLES + 3):
+        mode = chooser.pick(key)
+        after.append(mode)
+        chooser.record(key, mode, cost[mode])
+    assert after[-1] is False and after.count(True) <= chooser.SAMPLES
+    assert chooser.pick("other") is True  # keys are independent
+
+
+def test_adaptive_mode_gives_the_same_bits(monkeypatch):
+    """Whichever mode the chooser takes call by call, the E-step's bits are the same."""
+    import numba
+
+    if numba.get_num_threads() < 2:
+        pytest.skip("one numba thread")
+    monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "ADAPT", True)
+    chooser = fb_driver.ModeChooser()
+    monkeypatch.setattr(fb_driver, "_chooser", chooser)
+    for lengths in (np.random.default_rng(13).integers(20, 60, size=400), np.array([500])):
+        assert len(lengths) == 1 or fb_driver.chunk_count(int(lengths.sum()) * 16) > 1
+        rng = np.random.default_rng(14)
+        log_e, log_p0, A, index, lengths = _problem(rng, len(lengths), int(lengths.max()), 4,
+                                                    2, lengths)
+        runs = [forward_backward_indexed(log_e, log_p0, A, index, lengths)
+                for _ in range(2 * (chooser.SAMPLES + 1) + 2)]
+        for run in runs[1:]:
+            for a, b in zip(runs[0], run, strict=True):
+                np.testing.assert_array_equal(a, b)
+    modes = [{m for m in (True, False) if state[m]} for state in chooser._keys.values()]
+    assert len(modes) == 2 and all(m == {True, False} for m in modes)  # both modes ran

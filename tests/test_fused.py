@@ -252,6 +252,7 @@ def test_threaded_modes(name, mode, monkeypatch):
         if numba.get_num_threads() < 2:
             pytest.skip("one numba thread")
         monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(fb_driver, "ADAPT", False)  # always the threads
     for lengths in (LENGTHS, [40]):
         fam, got, ref = run_both(name, seed=3, K=3, M=2, lengths=lengths, tilt=True)
         check_all(fam, got, ref)
@@ -263,6 +264,7 @@ def test_threaded_results_do_not_depend_on_scheduling(monkeypatch):
     if numba.get_num_threads() < 2:
         pytest.skip("one numba thread")
     monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "ADAPT", False)  # always the threads
     lengths = np.random.default_rng(4).integers(0, 60, size=37)
     runs = [run_both("normal (gaussian_hmm.py)", 4, return_q=False, lengths=lengths)[1]
             for _ in range(3)]
@@ -277,6 +279,7 @@ def test_serial_only_is_respected(monkeypatch):
     of the threaded run: the mode (chunks, or one sequence split in two) follows the
     data, and only whether its pieces run on two threads follows serial_only."""
     monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(fb_driver, "ADAPT", False)  # always the threads
     threaded = run_both("normal (gaussian_hmm.py)", 5, lengths=[30])[1]
     monkeypatch.setattr(fb_driver, "_SERIAL_ONLY", True)
     serial = run_both("normal (gaussian_hmm.py)", 5, lengths=[30])[1]

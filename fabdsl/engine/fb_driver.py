@@ -31,7 +31,10 @@ How the work is spread over threads:
   stored other recursion. Two cores, the one (T, K) store, about half the time (1.9x
   measured);
 - small problems run on the calling thread: a parallel region costs a scheduler time
-  slice whenever another process holds a core.
+  slice whenever another process holds a core;
+- otherwise the faster of the two lately (`ModeChooser`): the same pass timed on threads
+  and on the calling thread, the other retried now and then, so a fit on a busy machine
+  leaves the threads and an idle one keeps them.
 
 The chunks and the split depend on the data alone, never on the threads, and partial
 sums are added in chunk (role) order: one thread (a ``jobs`` worker) and two give the
@@ -46,6 +49,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import sys
+import time
 from functools import cache, lru_cache
 from pathlib import Path
 from typing import NamedTuple
@@ -63,6 +67,7 @@ MAX_CHUNKS = 64
 # on two threads; 100 x 30, 0.55 and 0.38 ms)
 PARALLEL_MIN_WORK = 2**17
 _SERIAL_ONLY = False  # set in forked workers, see `serial_only`
+ADAPT = True  # follow the measured times of the threaded and serial modes (`ModeChooser`)
 
 
 
@@ -156,6 +161,58 @@ def _passes_text() -> str:
 
 
 # --- running ------------------------------------------------------------------------------
+
+
+class ModeChooser:
+    """Whether to run a pass on threads or on the calling thread: the faster lately.
+
+    The two give the same bits (the chunks and the halves are cut by the data, and their
+    sums added in order), so the choice is free to follow the machine. On an idle one two
+    threads pay (400 x 30 at K = 8: 1.4 against 2.1 ms); with another process on a core a
+    parallel region waits for its second thread's time slice (measured with a test run on
+    the other core: 6.2 ms against about 1.2 serial). Per key (a reader and the shape of
+    the work), the first calls try threads, then the calling thread, each first call
+    unrecorded (it may compile or load the code); after that the mode whose last
+    `SAMPLES` runs were faster is taken, and the other is tried again every `PROBE` calls,
+    so that a change of load is followed."""
+
+    SAMPLES = 2
+    PROBE = 32
+
+    def __init__(self) -> None:
+        self._keys: dict = {}
+
+    def pick(self, key) -> bool:
+        """True: threads."""
+        state = self._keys.setdefault(key, {"calls": 0, True: [], False: [], "seen": set()})
+        state["calls"] += 1
+        for mode in (True, False):  # each mode's first SAMPLES runs, threads first
+            if len(state[mode]) < self.SAMPLES:
+                return mode
+        best = min(state[True]) <= min(state[False])
+        return (not best) if state["calls"] % self.PROBE == 0 else best
+
+    def record(self, key, threaded: bool, seconds: float) -> None:
+        state = self._keys[key]
+        if threaded not in state["seen"]:  # a first call: compiling or loading
+            state["seen"].add(threaded)
+            return
+        runs = state[threaded]
+        runs.append(seconds)
+        del runs[: -self.SAMPLES]
+
+
+_chooser = ModeChooser()
+
+
+def _timed(key, threaded: bool, fn, *args) -> None:
+    """``fn(*args)``, its wall time recorded for the chooser under `key` (when adapting)."""
+    if not ADAPT:
+        fn(*args)
+        return
+    t0 = time.perf_counter()
+    fn(*args)
+    _chooser.record(key, threaded, time.perf_counter() - t0)
 
 
 def chunk_count(work: int) -> int:
@@ -261,12 +318,14 @@ def run(entry: Entries, data: tuple, p0: np.ndarray, A: np.ndarray, index: np.nd
     keep = q is not None
     t_store = max(1, int(lengths.max()) if n else 1)
     la_shape, ls_shape = reductions
-    parallel = not _SERIAL_ONLY and threads >= 2 and work >= PARALLEL_MIN_WORK
+    eligible = not _SERIAL_ONLY and threads >= 2 and work >= PARALLEL_MIN_WORK
 
     # a single sequence is split in two halves met from both ends, on two threads if
     # there are, else one after the other: chosen by the data, so the bits are the same
     if n == 1 and work >= PARALLEL_MIN_WORK:
-        split = entry.split if parallel else entry.split_serial
+        key = (entry.module.__name__, "split", work)
+        threaded = eligible and (not ADAPT or _chooser.pick(key))
+        split = entry.split if threaded else entry.split_serial
         outer = np.zeros((2, M, K, K))
         ltot = np.zeros((2, *la_shape))
         stot = np.zeros((2, *ls_shape))
@@ -275,14 +334,23 @@ def run(entry: Entries, data: tuple, p0: np.ndarray, A: np.ndarray, index: np.nd
         m = max(1, int(lengths[0]) // 2)
         args = (p0, A, AT, index, lengths, pairs, keep, store, np.empty((2, K)), outer, ltot,
                 stot, part, *data)
-        for phase in (0, 1):
-            fb_modules.call(entry.module, split, phase, m, 0, *args)
+
+        def phases():
+            for phase in (0, 1):
+                fb_modules.call(entry.module, split, phase, m, 0, *args)
+
+        if eligible:
+            _timed(key, threaded, phases)
+        else:
+            phases()
         log_z[0] = part.sum()
         return log_z, outer.sum(axis=0), ltot.sum(axis=0), stot.sum(axis=0)
 
     starts = chunk_starts(lengths, chunk_count(work))
     n_chunks = len(starts) - 1
-    threaded = parallel and n_chunks > 1
+    eligible = eligible and n_chunks > 1
+    key = (entry.module.__name__, "chunks", n_chunks, work)
+    threaded = eligible and (not ADAPT or _chooser.pick(key))
     slots = threads if threaded else 1
     store = np.empty((1, 1, K)) if keep else np.empty((slots, t_store, K))
     outer = np.zeros((n_chunks, M, K, K))
@@ -291,14 +359,16 @@ def run(entry: Entries, data: tuple, p0: np.ndarray, A: np.ndarray, index: np.nd
     qq = q if keep else np.zeros((1, 1, K))
     args = (starts, p0, A, AT, index, lengths, pairs, keep, qq, store, outer, ltot, stot, log_z,
             *data)
-    if not threaded:
+    if not eligible:  # no choice to make
         fb_modules.call(entry.module, entry.chunks_serial, *args)
+    elif not threaded:
+        _timed(key, False, fb_modules.call, entry.module, entry.chunks_serial, *args)
     else:
         # chunks handed out one at a time: with numba's default static split a region
         # lasts as long as its slowest thread, e.g. one sharing its core with a process
         previous = numba.set_parallel_chunksize(1)
         try:
-            fb_modules.call(entry.module, entry.chunks, *args)
+            _timed(key, True, fb_modules.call, entry.module, entry.chunks, *args)
         finally:
             numba.set_parallel_chunksize(previous)
     # chunk order, not thread order: the sums do not depend on the scheduling
