@@ -1,8 +1,10 @@
-"""What a fit imports: scipy's optimiser and signal packages only where they are used.
+"""What a fit imports: scipy's optimiser, signal and special-function packages only where
+they are used.
 
 A fresh process spent 0.3 s importing scipy.optimize and 0.5 s importing scipy.signal
 (2026-12-19), most of a second `fabdsl fit`'s time before its first iteration; a fit with
-closed-form M-steps and no reward weights needs neither.
+closed-form M-steps and no reward weights needs neither. scipy.special (0.3 s) is needed
+only by a family whose log-density has a special function (a Poisson's log-gamma).
 """
 
 import subprocess
@@ -18,7 +20,8 @@ import fabdsl as fd
 model = fd.load_model({model!r})
 x = np.random.default_rng(0).normal(size=(4, 30))
 fd.fit(model, {{"observations": x}}, restarts=1, max_iter=2, kernel="numpy")
-print(" ".join(m for m in ("scipy.optimize", "scipy.signal") if m in sys.modules))
+print(" ".join(m for m in ("scipy.optimize", "scipy.signal", "scipy.special")
+               if m in sys.modules))
 """
 
 
@@ -30,3 +33,8 @@ def imported(model: str) -> set[str]:
 
 def test_a_closed_form_hmm_fit_imports_neither():
     assert imported(str(ROOT / "models" / "gaussian_hmm.py")) == set()
+
+
+def test_a_special_function_brings_scipy_special():
+    """A Poisson HMM's log-density has log-gamma: its code is scipy's, and it fits."""
+    assert "scipy.special" in imported(str(ROOT / "models" / "poisson_hmm.py"))

@@ -6,7 +6,6 @@ p_k = sum_n w_nk x_n / sum_n w_nk n_n."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import gammaln
 
 from ..engine.problem import Emission
 from ..errors import FabdslError, ModelError
@@ -80,6 +79,8 @@ class MultinomialEmission(ObservedRows, Emission):
         self.observed = mask & ~np.isnan(x).any(axis=-1)
         self.x = x[self.observed]
         # the part of the log-density without parameters: log n! - sum log x_j!
+        from scipy.special import gammaln  # 0.3 s to import: only where it is used
+
         self.base = gammaln(self.x.sum(axis=1) + 1) - gammaln(self.x + 1).sum(axis=1)
 
     def n_free(self) -> int:

@@ -17,9 +17,26 @@ class NoClosedFormError(Exception):
 def lambdify(args: Sequence[sp.Symbol], expr):
     """Lambdify with common-subexpression elimination; returns a numpy function.
 
-    A constant expression comes back from sympy as a bare scalar; callers broadcast.
+    scipy's namespace only where the expression needs a special function from it
+    (``loggamma``, ``besseli``, ...): importing scipy.special takes about 0.3 s, a third
+    of the time to load a model without one. A constant expression comes back from
+    sympy as a bare scalar; callers broadcast.
     """
-    return sp.lambdify(list(args), expr, modules=["scipy", "numpy"], cse=True)
+    modules = ["scipy", "numpy"] if _needs_scipy(expr) else ["numpy"]
+    return sp.lambdify(list(args), expr, modules=modules, cse=True)
+
+
+def _needs_scipy(expr) -> bool:
+    """Whether scipy's printer writes any of `expr` (an expression, or nested sequences
+    and matrices of them) with a scipy function; its constants (``pi``) are numpy's too."""
+    if isinstance(expr, (list, tuple)):
+        return any(_needs_scipy(e) for e in expr)
+    if isinstance(expr, sp.MatrixBase):
+        return any(_needs_scipy(e) for e in expr)
+    from sympy.printing.numpy import SciPyPrinter
+
+    code = SciPyPrinter({"strict": False}).doprint(sp.sympify(expr))
+    return "scipy." in code.replace("scipy.constants.", "")
 
 
 def split_statistics(expr: sp.Expr, params: Sequence[sp.Symbol]):
