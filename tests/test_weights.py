@@ -67,3 +67,52 @@ def test_expected_rewards_follow_the_state_set():
         q = rng.dirichlet(np.ones(len(values)), size=data.mask.shape)
         np.testing.assert_allclose(bound.step_rewards(values, q), expected(values, q),
                                    rtol=1e-12)
+
+
+def _reward_model(reward):
+    """The paper's POMDP with another reward: `reward(s, a, o)` of the declared symbols."""
+    import fabdsl as fd
+
+    model = fd.Model("reward-test", states=fd.States(max=4), discount=0.9)
+    s = model.state
+    a = model.action(fd.Real())
+    o = model.observation(fd.Real())
+    model.observe(o, fd.Normal(loc=s, scale=1))
+    model.act(a, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
+    model.transition(fd.NearestRank(target=s + a))
+    model.reward(reward(s, a, o))
+    return model
+
+
+@pytest.mark.parametrize("name, reward, by_hand, separable", [
+    ("the paper's", lambda s, a, o: (-s**2 - a**2 + 10) / 10,
+     lambda s, a, o: (-s**2 - a**2 + 10) / 10, True),
+    ("observation times state", lambda s, a, o: o * s - a**2,
+     lambda s, a, o: o * s - a**2, True),
+    ("a square of the gap", lambda s, a, o: (s - a)**2 + 1 / (1 + o**2),
+     lambda s, a, o: (s - a)**2 + 1 / (1 + o**2), True),
+    ("the state alone", lambda s, a, o: 3 * s, lambda s, a, o: 3 * s + 0 * a, True),
+    ("not separable", lambda s, a, o: __import__("sympy").exp(s * a / 4),
+     lambda s, a, o: np.exp(s * a / 4), False),
+])
+def test_expected_reward_of_any_expression(name, reward, by_hand, separable):
+    """E_q[r] per step, the separable rewards by their state and data terms and the
+    others from the (n, T, K) table, against the reward evaluated by hand."""
+    import fabdsl as fd
+
+    model = fd.load_model(_reward_model(reward))
+    assert (model.reward_split is not None) is separable, name
+    rng = np.random.default_rng(1)
+    n, T = 6, 11
+    arrays = {"observations": rng.normal(2.0, 1.5, (n, T)), "actions": rng.normal(0, 1, (n, T)),
+              "lengths": rng.integers(1, T + 1, n)}
+    data = fd.load_data(arrays, model)
+    bound = model.bind(data)
+    a, o = np.nan_to_num(data.actions[..., 0]), np.nan_to_num(data.observations[..., 0])
+    for values in ([1.0, 2.0, 3.0, 4.0], [1.0, 3.0], [2.0]):
+        values = np.array(values)
+        q = rng.dirichlet(np.ones(len(values)), size=(n, T)) * data.mask[..., None]
+        table = by_hand(values[None, None, :], a[..., None], o[..., None])
+        expected = (q * table).sum(-1) * data.mask
+        np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=1e-12,
+                                   atol=1e-12)

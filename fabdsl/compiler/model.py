@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import sympy as sp
 
 from ..errors import DataError, ModelError
 from ..io.data import Dataset
@@ -30,7 +31,7 @@ from .multinomial import CompiledMultinomial
 from .mvn import CompiledMultivariateNormal
 from .score import LogScoreTransition
 from .softmax import SoftmaxTransition
-from .symbolic import broadcast, lambdify
+from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
 
 class CompiledModel:
@@ -127,6 +128,7 @@ class CompiledModel:
 
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
+        self.reward_split = None
         if spec is None:
             return "none", None, False, False
         if spec == "recorded":
@@ -140,6 +142,7 @@ class CompiledModel:
                 f"it may use the state value, the action and the observation"
             )
         uses_obs = bool(spec.free_symbols & set(obs.symbols))
+        self.reward_split = _split_reward(spec, s, symbols[1:])
         return "expression", lambdify(symbols, spec), s in spec.free_symbols, uses_obs
 
     def counts(self) -> dict:
@@ -269,6 +272,7 @@ class BoundModel:
         self.weight_options = compiled.weights
         self.reward_source = self._reward_source()
         self._fixed_rewards = None
+        self._reward_terms = None  # the data terms of a separable reward (r_0, h_1, ...)
         self._table_for, self._table = None, None
 
     @property
@@ -333,7 +337,28 @@ class BoundModel:
             self._fixed_rewards = self._rewards_without_state()
         if self._fixed_rewards is not None:
             return self._fixed_rewards
+        if self.compiled.reward_split is not None:
+            return self._split_rewards(values, q)
         return np.einsum("ntk,ntk->nt", q, self._reward_table(values)) * self.mask
+
+    def _split_rewards(self, values: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """E_q[r] of a reward r = r_0(x) + sum_m g_m(s) h_m(x): the state terms averaged
+        under q (one (N, K) x (K, M) product) times the data terms, plus r_0 (q sums to 1
+        on each step). No (n, T, K) table: at 10^6 steps and K = 8 it took 64 MB and most
+        of the weight refresh."""
+        g_fn, data_terms = self.compiled.reward_split
+        n, T, K = q.shape
+        G = np.stack([broadcast(g(values), (K,)) for g in g_fn], axis=1)  # (K, M)
+        if self._reward_terms is None:
+            args, _ = self._reward_args(values[:1])
+            data = [a[..., 0] for a in args[1:]]
+            self._reward_terms = [broadcast(h(*data), (n, T)) for h in data_terms]
+        rest, *h = self._reward_terms
+        qg = (q.reshape(-1, K) @ G).reshape(n, T, -1)
+        out = rest.copy()
+        for m, hm in enumerate(h):
+            out += hm * qg[..., m]
+        return out * self.mask
 
     def _reward_table(self, values: np.ndarray) -> np.ndarray:
         """(n, T, K) reward of each step under each state value, kept for the last state
@@ -347,6 +372,24 @@ class BoundModel:
         if table.size <= SMALL_CACHE:
             self._table_for, self._table = key, table
         return table
+
+
+def _split_reward(spec, s, others):
+    """A reward written r_0(x) + sum_m g_m(s) h_m(x), x the action and observation
+    symbols: ([g_m as numpy functions of s], [r_0, h_1, ... as functions of x]), or None
+    where no such split exists (a term such as exp(s a)) or the reward ignores s."""
+    if s not in spec.free_symbols:
+        return None
+    try:
+        data_parts, state_parts = split_statistics(spec, [s])
+    except NoClosedFormError:
+        return None
+    rest = sp.expand(spec - sum((g * h for g, h in zip(state_parts, data_parts,
+                                                        strict=True)), sp.Integer(0)))
+    if s in rest.free_symbols:
+        return None
+    return ([lambdify([s], g) for g in state_parts],
+            [lambdify(others, e) for e in (rest, *data_parts)])
 
 
 def _stream_of(data: Dataset, key: str) -> np.ndarray:
