@@ -8,28 +8,19 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import gammaln
 
-from ..engine.problem import Emission
-from ..errors import FabdslError, ModelError
-from .emissions import ObservedRows
-from .mixture import LocalSums
+from ..errors import FabdslError
+from .vector import CompiledVectorFamily, VectorEmission
 
 
-class CompiledMultinomial:
+class CompiledMultinomial(CompiledVectorFamily):
     """A `Multinomial` declaration on its vector space: count and JSON parameters."""
 
     kind = "multinomial"
+    needs = "Multinomial needs fd.Real(d) with d >= 2 columns of counts"
+    hint = "for one category per step use fd.Categorical on fd.Discrete(d)"
 
     def __init__(self, decl, variable, where: str):
-        self.family = decl
-        self.variable = variable
-        self.role = variable.role
-        self.where = where
-        space = variable.space
-        if space.discrete or space.dim is None or space.dim < 2:
-            raise ModelError(f"{where}: Multinomial needs fd.Real(d) with d >= 2 columns of "
-                             f"counts, but the {self.role} space is {space.describe()}; for "
-                             f"one category per step use fd.Categorical on fd.Discrete(d)")
-        self.d = space.dim
+        super().__init__(decl, variable, where)
         self.count = self.d - 1
 
     def describe_lines(self) -> list[str]:
@@ -37,14 +28,8 @@ class CompiledMultinomial:
                 f"  free parameters per state: {self.count} (a simplex of {self.d})",
                 "  M-step: closed-form (the weighted shares of the counts)"]
 
-    def check_fixed(self, values: np.ndarray) -> None:
-        return None
-
     def bind(self, x: np.ndarray, mask: np.ndarray, weighted: bool, data=None):
         return MultinomialEmission(self, x, mask, weighted)
-
-    def complexity(self, params: dict, k: int) -> None:
-        return None
 
     def state_to_json(self, params: dict, k: int) -> dict:
         return {"probs": params["probs"][k].tolist()}
@@ -68,33 +53,17 @@ class CompiledMultinomial:
         return rng.multinomial(self.family.trials, rows["probs"]).astype(float)
 
 
-class MultinomialEmission(ObservedRows, Emission):
+class MultinomialEmission(VectorEmission):
     """Multinomial counts on their data columns; the M-step from summed weighted counts."""
 
-    distributable = True
-
     def __init__(self, compiled: CompiledMultinomial, x, mask, weighted):
-        self.compiled = compiled
-        self.role = compiled.role
-        self.weighted = weighted
-        self.observed = mask & ~np.isnan(x).any(axis=-1)
-        self.x = x[self.observed]
+        super().__init__(compiled, x, mask, weighted)
         # the part of the log-density without parameters: log n! - sum log x_j!
         self.base = gammaln(self.x.sum(axis=1) + 1) - gammaln(self.x + 1).sum(axis=1)
 
-    def n_free(self) -> int:
-        return self.compiled.count
-
-    def log_density(self, params, values) -> np.ndarray:
-        n, T = self.observed.shape
-        out = np.zeros((n, T, len(values)))
+    def row_log_density(self, params) -> np.ndarray:
         logp = np.log(np.maximum(params["probs"], 1e-300))  # (K, d)
-        out[self.observed] = self.base[:, None] + self.x @ logp.T
-        return out
-
-    def mstep(self, weights, values, previous, penalise: bool = True,
-              shrink: float = 0.0) -> dict:
-        return self.solve(LocalSums(self, weights, values), values, previous, None)
+        return self.base[:, None] + self.x @ logp.T
 
     def partial(self, weights, values, name: str, *args):
         """``counts``: per state the weighted counts of each category (K, d)."""

@@ -9,30 +9,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..engine.problem import Emission
-from ..errors import FabdslError, ModelError
-from .emissions import ObservedRows
-from .mixture import LocalSums
+from ..errors import FabdslError
+from .emissions import floor_of
+from .vector import CompiledVectorFamily, VectorEmission
 
 LOG_2PI = float(np.log(2 * np.pi))
 
 
-class CompiledMultivariateNormal:
+class CompiledMultivariateNormal(CompiledVectorFamily):
     """A `MultivariateNormal` declaration on its vector space: count and JSON parameters."""
 
     kind = "multivariate-normal"
+    needs = "MultivariateNormal needs a real vector space fd.Real(d) with d >= 2"
+    hint = "use fd.Normal on a scalar"
 
     def __init__(self, decl, variable, where: str):
-        self.family = decl
-        self.variable = variable
-        self.role = variable.role
-        self.where = where
-        space = variable.space
-        if space.discrete or space.dim is None or space.dim < 2:
-            raise ModelError(f"{where}: MultivariateNormal needs a real vector space "
-                             f"fd.Real(d) with d >= 2, but the {self.role} space is "
-                             f"{space.describe()}; use fd.Normal on a scalar")
-        self.d = space.dim
+        super().__init__(decl, variable, where)
         self.count = self.d + self.d * (self.d + 1) // 2
 
     def describe_lines(self) -> list[str]:
@@ -41,14 +33,8 @@ class CompiledMultivariateNormal:
                 f"{self.d * (self.d + 1) // 2} covariance entries)",
                 "  M-step: closed-form (the weighted mean and covariance)"]
 
-    def check_fixed(self, values: np.ndarray) -> None:
-        return None
-
     def bind(self, x: np.ndarray, mask: np.ndarray, weighted: bool, data=None):
         return MultivariateNormalEmission(self, x, mask, weighted)
-
-    def complexity(self, params: dict, k: int) -> None:
-        return None
 
     def state_to_json(self, params: dict, k: int) -> dict:
         return {"loc": params["loc"][k].tolist(), "cov": params["cov"][k].tolist()}
@@ -83,35 +69,19 @@ def log_density_rows(x: np.ndarray, loc: np.ndarray, cov: np.ndarray) -> np.ndar
     return (-0.5 * (d * LOG_2PI + logdet[:, None] + (z**2).sum(axis=1))).T
 
 
-class MultivariateNormalEmission(ObservedRows, Emission):
+class MultivariateNormalEmission(VectorEmission):
     """The full-covariance Normal on its data column; the M-step from summed moments."""
 
-    distributable = True
-
     def __init__(self, compiled: CompiledMultivariateNormal, x, mask, weighted):
-        self.compiled = compiled
-        self.role = compiled.role
-        self.weighted = weighted
-        self.observed = mask & ~np.isnan(x).any(axis=-1)
-        self.x = x[self.observed]
+        super().__init__(compiled, x, mask, weighted)
         spread = self.x.std(axis=0) if len(self.x) else np.ones(compiled.d)
-        self.floor = 1e-3 * np.where(spread > 0, spread, 1.0)
+        self.floor = floor_of(spread)
 
-    def n_free(self) -> int:
-        return self.compiled.count
-
-    def log_density(self, params, values) -> np.ndarray:
-        n, T = self.observed.shape
-        out = np.zeros((n, T, len(values)))
-        out[self.observed] = log_density_rows(self.x, params["loc"], params["cov"])
-        return out
+    def row_log_density(self, params) -> np.ndarray:
+        return log_density_rows(self.x, params["loc"], params["cov"])
 
     def rows(self, weights: np.ndarray) -> np.ndarray:
         return weights[self.observed]
-
-    def mstep(self, weights, values, previous, penalise: bool = True,
-              shrink: float = 0.0) -> dict:
-        return self.solve(LocalSums(self, weights, values), values, previous, self.floor)
 
     def partial(self, weights, values, name: str, *args):
         """``moments``: per state sum w, sum w (x - c) and sum w (x - c)(x - c)' about
