@@ -21,7 +21,6 @@ policy, which sees the state.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ from .compiler.linear import CompiledLinearGaussian
 from .compiler.model import CompiledModel
 from .compiler.symbolic import broadcast
 from .errors import FabdslError, FabdslWarning
-from .io.atomic import write_atomic
+from .io.atomic import write_json
 from .io.params import params_from_json
 from .result import FitResult, read_result
 
@@ -502,8 +501,7 @@ class Evaluation:
                 f"steps, discount {self.discount:g}, seed {self.seed})")
 
     def save(self, path: str | Path) -> None:
-        text = json.dumps(self.to_dict(), indent=1)
-        write_atomic(path, lambda fh: fh.write(text.encode()), what="evaluation file")
+        write_json(path, self.to_dict(), what="evaluation file")
 
 
 def _summarise(returns, n_steps, discount, seed, agent, environment) -> Evaluation:

@@ -9,15 +9,13 @@ at any point ends the run the same way.
 from __future__ import annotations
 
 import argparse
-import io
-import json
 import sys
 import warnings
 from pathlib import Path
 
 from . import __version__, interrupt
 from .errors import FabdslError, FabdslWarning
-from .io.atomic import check_target, write_atomic
+from .io.atomic import check_target, write_json, write_npz
 from .progress import Progress
 
 
@@ -227,8 +225,8 @@ def run_fit(args) -> int:
     from . import api, guards
     from .io.tables import is_table_path
 
-    if args.max_states is not None and args.max_states < 1:
-        raise FabdslError(f"--max-states {args.max_states}: expected an integer of at least 1")
+    if args.max_states is not None:
+        _at_least(1, ("--max-states", args.max_states))
     inputs = [("model file", args.model)] + [("data file", d) for d in args.data]
     if args.out:
         check_target(args.out, "result file", inputs)
@@ -296,9 +294,7 @@ def run_evaluate(args) -> int:
     if not args.env or not args.params:
         raise FabdslError("evaluate needs the true environment (--env ENV_MODEL --params "
                           "JSON) or logs to judge the agent from (--data LOGS --model MODEL)")
-    for flag, value in (("--agents", args.agents), ("--steps", args.steps)):
-        if value < 1:
-            raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
+    _at_least(1, ("--agents", args.agents), ("--steps", args.steps))
     env_model = api.load_model(args.env)
     agent_model = api.load_model(args.model) if args.model else env_model
     inputs = [("result file", args.result), ("environment model file", args.env),
@@ -317,9 +313,7 @@ def run_evaluate(args) -> int:
         print("oracle (sees the true state): " + oracle.summary())
         out["oracle"] = oracle.to_dict()
     if args.json:
-        text = json.dumps(out, indent=1)
-        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file",
-                     inputs=inputs)
+        write_json(args.json, out, what="evaluation file", inputs=inputs)
         print(f"evaluation written to {args.json}")
     return 0
 
@@ -336,11 +330,8 @@ def run_evaluate_offline(args) -> int:
                           "fitted with")
     if args.estimator is not None and args.estimator not in ESTIMATORS:
         raise FabdslError(f"--estimator {args.estimator}: choose from {', '.join(ESTIMATORS)}")
-    for flag, value in (("--agents", args.agents), ("--boot", args.boot)):
-        if value < 1:
-            raise FabdslError(f"{flag} {value}: expected an integer of at least 1")
-    if args.model_boot < 0:
-        raise FabdslError(f"--model-boot {args.model_boot}: expected an integer of at least 0")
+    _at_least(1, ("--agents", args.agents), ("--boot", args.boot))
+    _at_least(0, ("--model-boot", args.model_boot))
     inputs = [("result file", args.result), ("model file", args.model),
               ("behaviour file", args.behaviour)] + [("data file", d) for d in args.data]
     if args.json:
@@ -360,11 +351,16 @@ def run_evaluate_offline(args) -> int:
     if args.json:
         out = ev.to_dict()
         out["value"] = ev.value
-        text = json.dumps(out, indent=1)
-        write_atomic(args.json, lambda fh: fh.write(text.encode()), what="evaluation file",
-                     inputs=inputs)
+        write_json(args.json, out, what="evaluation file", inputs=inputs)
         print(f"evaluation written to {args.json}")
     return 0
+
+
+def _at_least(minimum: int, *options: tuple[str, int]) -> None:
+    """Refuse a count option below `minimum`: ``(flag, value)`` pairs, checked in order."""
+    for flag, value in options:
+        if value < minimum:
+            raise FabdslError(f"{flag} {value}: expected an integer of at least {minimum}")
 
 
 def run_simulate(args) -> int:
@@ -379,17 +375,12 @@ def run_simulate(args) -> int:
                           record_rewards=args.record_rewards,
                           record_propensities=args.propensities and model.policy is not None)
     arrays["seed"] = np.array(args.seed)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="data file",
-                 inputs=inputs)
+    write_npz(args.out, arrays, what="data file", inputs=inputs)
     print(f"wrote {args.n} sequences of {args.T} steps to {args.out}")
     return 0
 
 
 def run_decode(args) -> int:
-    import numpy as np
-
     from . import api
     from .inference import Decoder
 
@@ -400,10 +391,7 @@ def run_decode(args) -> int:
     decoder = Decoder(model, args.params)
     data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)
     decoded = decoder.decode(data)
-    buf = io.BytesIO()
-    np.savez(buf, **decoded.arrays())
-    write_atomic(args.out, lambda fh: fh.write(buf.getvalue()), what="decoded file",
-                 inputs=inputs)
+    write_npz(args.out, decoded.arrays(), what="decoded file", inputs=inputs)
     print(f"decoded {data.n_sequences} sequences ({data.n_steps} steps) with {decoder.label}")
     print(f"log-likelihood {decoded.log_likelihood.sum():.2f}   MAP path log-probability "
           f"{decoded.map_log_prob.sum():.2f}   states {_values(decoded.state_values)}")

@@ -29,7 +29,6 @@ matrix product, not a loop.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -39,7 +38,7 @@ import numpy as np
 
 from .engine.staged_filter import forward_stages
 from .errors import DataError, FabdslError, FabdslWarning
-from .io.atomic import write_atomic
+from .io.atomic import write_json
 
 __all__ = ["Estimate", "OfflineEvaluation", "evaluate_offline", "bootstrap_refits",
            "ESTIMATORS", "DEFAULT"]
@@ -224,8 +223,7 @@ class OfflineEvaluation:
         return "\n".join(lines)
 
     def save(self, path: str | Path) -> None:
-        text = json.dumps(self.to_dict(), indent=1)
-        write_atomic(path, lambda fh: fh.write(text.encode()), what="evaluation file")
+        write_json(path, self.to_dict(), what="evaluation file")
 
 
 # ---- the pieces of the logs under the models ------------------------------------------------

@@ -13,7 +13,7 @@ from . import __version__
 from .engine.fabps import Engine, FitOptions, PathState
 from .errors import FabdslError
 from .guards import check_finite_result
-from .io.atomic import write_atomic
+from .io.atomic import write_json
 from .io.params import params_to_json
 from .persist import ModelByReference
 
@@ -218,9 +218,7 @@ class FitResult(ModelByReference):
         -------
         None
         """
-        text = json.dumps(self.to_dict(reproducible), indent=1)
-        write_atomic(path, lambda fh: fh.write(text.encode()), what="result file",
-                     inputs=inputs)
+        write_json(path, self.to_dict(reproducible), what="result file", inputs=inputs)
 
     def summary(self) -> str:
         """The text ``fabdsl fit`` prints: the selection, each state's parameters, the

@@ -12,7 +12,7 @@ from test_cli_errors import FAST, SYNTHETIC, TRUTH, fail_cleanly, synthetic  # n
 
 from fabdsl.cli import main
 from fabdsl.errors import FabdslError
-from fabdsl.io.atomic import check_target, write_atomic
+from fabdsl.io.atomic import check_target, write_atomic, write_json, write_npz
 
 
 @pytest.fixture
@@ -95,6 +95,28 @@ def test_write_atomic_replaces_a_regular_file_and_leaves_no_temporary(tmp_path):
     write_atomic(target, lambda fh: fh.write(b"new"))
     assert target.read_bytes() == b"new"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def test_write_json_and_write_npz_round_trip_and_keep_the_policy(tmp_path):
+    """The JSON and .npz writers read back what they were given, leave no temporary, and
+    refuse an output that is an input, naming what it is."""
+    import numpy as np
+
+    obj = {"a": [1, 2.5], "b": {"c": None}}
+    write_json(tmp_path / "o.json", obj, what="result file")
+    assert json.loads((tmp_path / "o.json").read_text()) == obj
+    arrays = {"x": np.arange(6.0).reshape(2, 3), "seed": np.array(7)}
+    write_npz(tmp_path / "o.npz", arrays, what="data file")
+    with np.load(tmp_path / "o.npz") as got:
+        assert sorted(got.files) == ["seed", "x"]
+        np.testing.assert_array_equal(got["x"], arrays["x"])
+        assert got["seed"] == 7
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o.json", "o.npz"]
+    with pytest.raises(FabdslError, match="decoded file .* is the model file"):
+        write_npz(tmp_path / "o.json", arrays, what="decoded file",
+                  inputs=[("model file", tmp_path / "o.json")])
+    with pytest.raises(FabdslError, match="evaluation file .* is a folder"):
+        write_json(tmp_path, obj, what="evaluation file")
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):

@@ -17,6 +17,8 @@ The output policy (docs/file-formats.md, "Output files"):
 from __future__ import annotations
 
 import contextlib
+import io
+import json
 import os
 import stat
 import tempfile
@@ -107,6 +109,23 @@ def write_atomic(path: str | Path, write: Callable, what: str = "output file",
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             interrupt.discard(tmp)
+
+
+def write_json(path: str | Path, obj, what: str = "output file",
+               inputs: Iterable[tuple[str, str | Path]] = ()) -> None:
+    """Write `obj` as JSON (``json.dumps(obj, indent=1)``), atomically (`write_atomic`)."""
+    text = json.dumps(obj, indent=1)  # before the file: an unserialisable obj writes nothing
+    write_atomic(path, lambda fh: fh.write(text.encode()), what=what, inputs=inputs)
+
+
+def write_npz(path: str | Path, arrays: dict, what: str = "output file",
+              inputs: Iterable[tuple[str, str | Path]] = ()) -> None:
+    """Write `arrays` as an .npz archive (``np.savez``), atomically (`write_atomic`)."""
+    import numpy as np  # here: the command line imports this module before numpy
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(path, lambda fh: fh.write(buf.getvalue()), what=what, inputs=inputs)
 
 
 def _umask() -> int:
