@@ -278,34 +278,52 @@ def plot_sequence(result, data, i: int = 0, model=None, title: str | None = None
     L = int(ds.lengths[i])
     obs, act = ds.observations[i:i + 1, :L], ds.actions[i:i + 1, :L]
     belief = batch.beliefs(obs, act)[0]
-    t = np.arange(L)
-    fig, (top, bottom) = new_figure(2, 1, figsize=(7.0, 5.0), sharex=True)
-    for j in range(obs.shape[2]):
-        top.plot(t, obs[0, :, j], ".-", color="C0", lw=0.8, ms=3,
-                 label="observation" if j == 0 else None)
-    for j in range(act.shape[2]):
-        top.plot(t, act[0, :, j], ".-", color="C2", lw=0.8, ms=3,
-                 label="action" if j == 0 else None)
-    top.set_ylabel("value")
-    top.legend(fontsize=7, loc="upper right")
     values = batch.values
     order = np.argsort(values)
-    image = bottom.imshow(belief[:, order].T, aspect="auto", origin="lower", cmap="Greys",
-                          vmin=0, vmax=1, interpolation="nearest",
-                          extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
-    fig.colorbar(image, ax=bottom, label="b_t(k)", pad=0.01)
-    bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
-    bottom.plot(t, np.argmax(belief[:, order], axis=1), color="C3", lw=1, label="argmax b_t")
+    lines = [(np.argmax(belief[:, order], axis=1), "-",
+              {"color": "C3", "lw": 1, "label": "argmax b_t"})]
     if ds.states is not None:
         # true states are positions in the truth's list; draw them by value on the
         # fitted states' rows (nearest fitted value)
         true_vals = batch.model.values[np.asarray(ds.states[i, :L], dtype=int)]
         rows = np.abs(values[order][None, :] - true_vals[:, None]).argmin(axis=1)
-        bottom.plot(t, rows, "o", color="C1", ms=2.5, label="true state")
+        lines.append((rows, "o", {"color": "C1", "ms": 2.5, "label": "true state"}))
+    return _sequence_figure(
+        obs[0], act[0], belief, values, order, "b_t(k)", lines,
+        title or f"model {batch.model.name!r}, sequence {i}: filtered belief b_t")
+
+
+def _sequence_figure(obs, act, probs, values, order, colour_label: str, lines, title: str):
+    """The two panels of `plot_sequence` and `plot_posterior`: one sequence's data over t,
+    and a probability of each state at each step as an image with a colour bar.
+
+    `obs` and `act` are (L, width) (`act` None without actions), `probs` (L, K); the
+    image's rows are the states in `order` (their values' order, bottom to top), and
+    `lines` are ``(rows (L,), format, style)`` drawn over it, rows counted in that
+    order."""
+    L = len(probs)
+    t = np.arange(L)
+    fig, (top, bottom) = new_figure(2, 1, figsize=(7.0, 5.0), sharex=True)
+    for j in range(obs.shape[1]):
+        top.plot(t, obs[:, j], ".-", color="C0", lw=0.8, ms=3,
+                 label="observation" if j == 0 else None)
+    if act is not None:
+        for j in range(act.shape[1]):
+            top.plot(t, act[:, j], ".-", color="C2", lw=0.8, ms=3,
+                     label="action" if j == 0 else None)
+    top.set_ylabel("value")
+    top.legend(fontsize=7, loc="upper right")
+    image = bottom.imshow(probs[:, order].T, aspect="auto", origin="lower", cmap="Greys",
+                          vmin=0, vmax=1, interpolation="nearest",
+                          extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
+    fig.colorbar(image, ax=bottom, label=colour_label, pad=0.01)
+    bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
+    for rows, fmt, style in lines:
+        bottom.plot(t, rows, fmt, **style)
     bottom.set_ylabel("state value")
     bottom.set_xlabel("t")
     bottom.legend(fontsize=7, loc="upper right")
-    fig.suptitle(title or f"model {batch.model.name!r}, sequence {i}: filtered belief b_t")
+    fig.suptitle(title)
     return fig
 
 
@@ -559,36 +577,19 @@ def plot_posterior(result, data, i: int = 0, model=None, title: str | None = Non
     decoded = decoder.decode(one)
     L = int(one.lengths[0])
     post, path = decoded.smoothed[0, :L], decoded.map_states[0, :L]
-    t = np.arange(L)
-    fig, (top, bottom) = new_figure(2, 1, figsize=(7.0, 5.0), sharex=True)
-    for j in range(one.observations.shape[2]):
-        top.plot(t, one.observations[0, :L, j], ".-", color="C0", lw=0.8, ms=3,
-                 label="observation" if j == 0 else None)
-    if one.actions is not None:
-        for j in range(one.actions.shape[2]):
-            top.plot(t, one.actions[0, :L, j], ".-", color="C2", lw=0.8, ms=3,
-                     label="action" if j == 0 else None)
-    top.set_ylabel("value")
-    top.legend(fontsize=7, loc="upper right")
     values = decoder.state_values
     order = np.argsort(values)
     rank = np.argsort(order)  # row of each state in the drawn order
-    image = bottom.imshow(post[:, order].T, aspect="auto", origin="lower", cmap="Greys",
-                          vmin=0, vmax=1, interpolation="nearest",
-                          extent=(-0.5, L - 0.5, -0.5, len(values) - 0.5))
-    fig.colorbar(image, ax=bottom, label="p(s_t = k | sequence)", pad=0.01)
-    bottom.set_yticks(range(len(values)), [f"{v:g}" for v in values[order]])
-    bottom.plot(t, rank[path], color="C3", lw=1, label="Viterbi path")
+    lines = [(rank[path], "-", {"color": "C3", "lw": 1, "label": "Viterbi path"})]
     if one.states is not None:
         # the data's states are positions in the simulator's list, whose labels need not
         # be the fitted states' (an HMM's values are only labels): each true state is drawn
         # on the row of the fitted state holding most of its posterior mass
         truth = np.asarray(one.states[0, :L], dtype=int)
         rows = rank[_matched_states(truth, post)]
-        bottom.plot(t, rows, "o", color="C1", ms=2.5,
-                    label="true state (matched by posterior mass)")
-    bottom.set_ylabel("state value")
-    bottom.set_xlabel("t")
-    bottom.legend(fontsize=7, loc="upper right")
-    fig.suptitle(title or f"model {decoder.model.name!r}, sequence {i}: smoothed posterior")
-    return fig
+        lines.append((rows, "o", {"color": "C1", "ms": 2.5,
+                                  "label": "true state (matched by posterior mass)"}))
+    act = None if one.actions is None else one.actions[0, :L]
+    return _sequence_figure(
+        one.observations[0, :L], act, post, values, order, "p(s_t = k | sequence)", lines,
+        title or f"model {decoder.model.name!r}, sequence {i}: smoothed posterior")
