@@ -101,9 +101,20 @@ class InputDrivenTransition(SteppedTransition):
     share (`SoftmaxTransition`, `LogScoreTransition`): expected counts kept per step,
     (n T, K, K), which their M-steps weigh by each step's covariates, and the covariate
     columns of a simulated step. ``shape`` is the data's (n, T); ``action_symbols``,
-    ``inputs`` (declared input variables) and ``where`` come from the subclass."""
+    ``inputs`` (declared input variables) and ``where`` are set by `declare_covariates`,
+    which a subclass calls when it is made."""
 
     shape: tuple[int, int]
+
+    def declare_covariates(self, model, where: str) -> list[sp.Symbol]:
+        """Set `where`, `action_symbols` (the action's, () without one) and `inputs` (the
+        declared input variables) from `model`; returns the inputs' symbols, which follow
+        the action's in `data_columns` and `step_columns`."""
+        self.where = where
+        act = model.variables.get("action")
+        self.action_symbols = tuple(act.symbols) if act is not None else ()
+        self.inputs = list(getattr(model, "inputs", []))
+        return [sym for var in self.inputs for sym in var.symbols]
 
     def data_columns(self, data) -> list[np.ndarray]:
         """The covariates of every step of `data`, one (n, T) column per symbol: the

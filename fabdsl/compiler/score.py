@@ -30,12 +30,8 @@ class LogScoreTransition(InputDrivenTransition):
 
     def __init__(self, spec: LogScore, model, data=None, where: str = "model"):
         self.spec = spec
-        self.where = where
         score = spec.score
-        act = model.variables.get("action")
-        self.action_symbols = tuple(act.symbols) if act is not None else ()
-        self.inputs = list(getattr(model, "inputs", []))
-        input_symbols = [sym for var in self.inputs for sym in var.symbols]
+        input_symbols = self.declare_covariates(model, where)
         self.coefs = sorted(score.atoms(Coefficient), key=str)
         allowed = {s_prev, s_next, *self.action_symbols, *input_symbols, *self.coefs}
         extra = score.free_symbols - allowed

@@ -30,11 +30,7 @@ class SoftmaxTransition(InputDrivenTransition):
 
     def __init__(self, spec: Softmax, model, data=None, where: str = "model"):
         self.spec = spec
-        self.where = where
-        act = model.variables.get("action")
-        self.action_symbols = tuple(act.symbols) if act is not None else ()
-        self.inputs = list(getattr(model, "inputs", []))
-        input_symbols = [sym for var in self.inputs for sym in var.symbols]
+        input_symbols = self.declare_covariates(model, where)
         allowed = set(self.action_symbols) | set(input_symbols)
         for f in spec.features:
             extra = f.free_symbols - allowed
