@@ -232,8 +232,8 @@ def test_a_split_sequence_gives_the_same_bits_on_one_thread(monkeypatch):
 
 def test_mode_chooser_follows_the_faster_mode():
     """Threads first, then the calling thread, each first run unrecorded; then the mode
-    whose recent runs were faster, the other retried every PROBE calls; a slowed mode is
-    left within SAMPLES runs."""
+    whose recent runs were faster, the other retried every PROBE calls; one slow run
+    changes nothing, and a slowed mode is left within SAMPLES runs."""
     chooser = fb_driver.ModeChooser()
     key = "k"
     cost = {True: 1.0, False: 2.0}  # threads faster
@@ -248,6 +248,11 @@ def test_mode_chooser_follows_the_faster_mode():
     # every PROBE-th call tries the slower mode once; the others take the faster
     calls = range(probing + 1, 3 * chooser.PROBE + 1)
     assert rest == [call % chooser.PROBE != 0 for call in calls]
+    mode = chooser.pick(key)
+    assert mode is True
+    chooser.record(key, True, 10.0)  # one slow run: still threads
+    assert chooser.pick(key) is True
+    chooser.record(key, True, cost[True])
     cost[True] = 10.0  # a busy core: threads now wait
     after = []
     for _ in range(chooser.SAMPLES + 3):

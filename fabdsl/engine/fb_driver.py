@@ -173,10 +173,11 @@ class ModeChooser:
     the other core: 6.2 ms against about 1.2 serial). Per key (a reader and the shape of
     the work), the first calls try threads, then the calling thread, each first call
     unrecorded (it may compile or load the code); after that the mode whose last
-    `SAMPLES` runs were faster is taken, and the other is tried again every `PROBE` calls,
-    so that a change of load is followed."""
+    `SAMPLES` runs have the smaller median is taken (one slow run among them changes
+    nothing; a lasting change of load does), and the other is tried again every `PROBE`
+    calls, so that the end of a load is followed too."""
 
-    SAMPLES = 2
+    SAMPLES = 5
     PROBE = 32
 
     def __init__(self) -> None:
@@ -189,7 +190,7 @@ class ModeChooser:
         for mode in (True, False):  # each mode's first SAMPLES runs, threads first
             if len(state[mode]) < self.SAMPLES:
                 return mode
-        best = min(state[True]) <= min(state[False])
+        best = _median(state[True]) <= _median(state[False])
         return (not best) if state["calls"] % self.PROBE == 0 else best
 
     def record(self, key, threaded: bool, seconds: float) -> None:
@@ -203,6 +204,10 @@ class ModeChooser:
 
 
 _chooser = ModeChooser()
+
+
+def _median(runs: list) -> float:
+    return sorted(runs)[len(runs) // 2]
 
 
 def _timed(key, threaded: bool, fn, *args) -> None:
