@@ -68,7 +68,7 @@ class CompiledModel:
             fam.check_fixed(self.values)
         self._check_transition(act)
         (self.reward_kind, self.reward_fn, self.reward_uses_state,
-         self.reward_uses_observation) = self._compile_reward(obs, act)
+         self.reward_uses_observation, self.reward_split) = self._compile_reward(obs, act)
 
     @property
     def source(self) -> str | None:
@@ -128,11 +128,10 @@ class CompiledModel:
 
     def _compile_reward(self, obs, act):
         spec = self.declaration.reward_spec
-        self.reward_split = None
         if spec is None:
-            return "none", None, False, False
+            return "none", None, False, False, None
         if spec == "recorded":
-            return "recorded", None, False, False
+            return "recorded", None, False, False, None
         s = self.declaration.state
         symbols = [s, *(act.symbols if act else ()), *obs.symbols]
         extra = spec.free_symbols - set(symbols)
@@ -142,8 +141,8 @@ class CompiledModel:
                 f"it may use the state value, the action and the observation"
             )
         uses_obs = bool(spec.free_symbols & set(obs.symbols))
-        self.reward_split = _split_reward(spec, s, symbols[1:])
-        return "expression", lambdify(symbols, spec), s in spec.free_symbols, uses_obs
+        return ("expression", lambdify(symbols, spec), s in spec.free_symbols, uses_obs,
+                _split_reward(spec, s, symbols[1:]))
 
     def counts(self) -> dict:
         """Free-parameter counts as sympy expressions of K (per state and global)."""
