@@ -116,3 +116,55 @@ def test_expected_reward_of_any_expression(name, reward, by_hand, separable):
         expected = (q * table).sum(-1) * data.mask
         np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=1e-12,
                                    atol=1e-12)
+
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+# factors of a reward term: (sympy of the state, numpy of it), (sympy of the data, numpy)
+STATE_FACTORS = [(lambda s: 1, lambda s: 1.0), (lambda s: s, lambda s: s),
+                 (lambda s: s**2, lambda s: s**2),
+                 (lambda s: __import__("sympy").exp(-s / 4), lambda s: np.exp(-s / 4))]
+DATA_FACTORS = [(lambda a, o: 1, lambda a, o: 1.0), (lambda a, o: a, lambda a, o: a),
+                (lambda a, o: a**2, lambda a, o: a**2), (lambda a, o: o * a, lambda a, o: o * a),
+                (lambda a, o: __import__("sympy").sin(o), lambda a, o: np.sin(o))]
+
+
+@settings(max_examples=15, deadline=None, derandomize=True, database=None,
+          suppress_health_check=list(HealthCheck))
+@given(terms=st.lists(st.tuples(st.floats(-3, 3).filter(lambda c: abs(c) > 0.1),
+                                st.integers(0, len(STATE_FACTORS) - 1),
+                                st.integers(0, len(DATA_FACTORS) - 1)), min_size=1, max_size=4),
+       coupled=st.booleans())
+def test_expected_reward_of_random_rewards(terms, coupled):
+    """Random sums of state x data terms (and, with `coupled`, a term exp(s a / 8) that does
+    not separate): E_q[r] by whichever route the compiler takes equals the reward by hand."""
+    import sympy as sp
+
+    def reward(s, a, o):
+        out = sum(c * STATE_FACTORS[i][0](s) * DATA_FACTORS[j][0](a, o) for c, i, j in terms)
+        return out + (sp.exp(s * a / 8) if coupled else 0)
+
+    def by_hand(s, a, o):
+        out = sum(c * STATE_FACTORS[i][1](s) * DATA_FACTORS[j][1](a, o) for c, i, j in terms)
+        return out + (np.exp(s * a / 8) if coupled else 0.0)
+
+    import fabdsl as fd
+
+    try:
+        model = fd.load_model(_reward_model(reward))
+    except fd.ModelError:  # terms that cancel to a constant: a reward without the state
+        return
+    rng = np.random.default_rng(len(terms))
+    n, T = 4, 9
+    arrays = {"observations": rng.normal(2.0, 1.5, (n, T)), "actions": rng.normal(0, 1, (n, T)),
+              "lengths": rng.integers(1, T + 1, n)}
+    data = fd.load_data(arrays, model)
+    bound = model.bind(data)
+    a, o = np.nan_to_num(data.actions[..., 0]), np.nan_to_num(data.observations[..., 0])
+    values = np.array([1.0, 2.5, 4.0])
+    q = rng.dirichlet(np.ones(3), size=(n, T)) * data.mask[..., None]
+    table = by_hand(values[None, None, :], a[..., None], o[..., None]) * np.ones(3)
+    expected = (q * table).sum(-1) * data.mask
+    np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=1e-10, atol=1e-10)
