@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 CODE = """
@@ -38,3 +40,23 @@ def test_a_closed_form_hmm_fit_imports_neither():
 def test_a_special_function_brings_scipy_special():
     """A Poisson HMM's log-density has log-gamma: its code is scipy's, and it fits."""
     assert "scipy.special" in imported(str(ROOT / "models" / "poisson_hmm.py"))
+
+
+POMDP = """
+import sys
+import fabdsl as fd
+fd.fit(fd.load_model({model!r}), {data!r}, restarts=1, max_iter=2)
+print("scipy.signal" in sys.modules)
+"""
+
+
+def test_reward_weights_without_scipy_signal_where_numba_is():
+    """The reward-to-go is compiled where numba is installed: a wFIC fit of the paper's
+    POMDP (weights refreshed from the posterior) then never imports scipy.signal (0.5 to
+    0.8 s)."""
+    pytest.importorskip("numba")
+    code = POMDP.format(model=str(ROOT / "models" / "paper_synthetic.py"),
+                        data=str(ROOT / "examples" / "paper_synthetic.npz"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT)
+    assert out.stdout.split()[-1] == "False"

@@ -25,6 +25,21 @@ def test_reward_to_go_matches_the_definition(beta):
     assert np.allclose(reward_to_go(r_padded, mask, beta), _loop_reward_to_go(r, lengths, beta))
 
 
+def test_compiled_reward_to_go_is_scipys_filter_bit_for_bit():
+    """The compiled recursion and scipy's filter: the same operations, the same bits, with
+    padding (NaN rewards past each length) and a single long sequence."""
+    pytest.importorskip("numba")
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(3)
+    for n, T in ((40, 25), (1, 5000)):
+        r = rng.normal(size=(n, T))
+        mask = np.arange(T)[None] < rng.integers(1, T + 1, n)[:, None]
+        r[~mask] = np.nan
+        ref = lfilter([1.0], [1.0, -0.9], np.where(mask, r, 0.0)[:, ::-1], axis=1)[:, ::-1]
+        np.testing.assert_array_equal(reward_to_go(r, mask, 0.9), ref * mask)
+
+
 def test_shift_exp_raw_and_normalisation():
     mask = np.array([[True, True, True], [True, True, False]])
     Q = np.array([[1.0, -2.0, 3.0], [0.5, 0.0, 7.0]])

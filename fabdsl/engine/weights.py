@@ -2,22 +2,52 @@
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 
 from ..errors import DataError
+from . import fb_driver
 
 
 def reward_to_go(rewards: np.ndarray, mask: np.ndarray, discount: float) -> np.ndarray:
-    """Q[i, t] = sum_{j >= t} discount**(j - t) * rewards[i, j] within each sequence."""
-    # imported here: scipy.signal takes 0.5 s to import, which a fit without reward
-    # weights (an HMM) should not pay before its first iteration
+    """Q[i, t] = sum_{j >= t} discount**(j - t) * rewards[i, j] within each sequence.
+
+    The recursion Q_t = r_t + discount Q_{t+1} backwards in time, compiled where numba is
+    installed, else scipy's first-order filter (the same operations in the same order,
+    so the same bits). Padding (zero reward) comes last in time, so it adds nothing."""
+    if fb_driver.available():  # one pass, the mask applied in it
+        q = np.empty(rewards.shape)
+        _compiled()(np.ascontiguousarray(rewards, dtype=np.float64),
+                    np.ascontiguousarray(mask, dtype=np.bool_), float(discount), q)
+        return q
+    # imported here: scipy.signal takes 0.5 to 0.8 s to import, which a fit without reward
+    # weights (an HMM), or with numba, should not pay before its first iteration
     from scipy.signal import lfilter
 
     r = np.where(mask, rewards, 0.0)
-    # A first-order recursive filter run backwards in time; padding (zero reward) comes
-    # first in reversed order, so it adds nothing.
     q = lfilter([1.0], [1.0, -discount], r[:, ::-1], axis=1)[:, ::-1]
     return q * mask
+
+
+def _backward_recursion(rewards, mask, discount, out):
+    n, T = rewards.shape
+    for i in range(n):
+        acc = 0.0
+        for t in range(T - 1, -1, -1):
+            if mask[i, t]:
+                acc = rewards[i, t] + discount * acc
+                out[i, t] = acc
+            else:  # padding: no reward, and no value
+                acc = 0.0 + discount * acc
+                out[i, t] = 0.0
+
+
+@cache
+def _compiled():
+    import numba
+
+    return numba.njit(cache=True, nogil=True)(_backward_recursion)
 
 
 def transform(Q: np.ndarray, mask: np.ndarray, transform: str, normalise: str, tau: float,
