@@ -1,10 +1,14 @@
 """Reward-to-go and the weight transforms of spec §2, against explicit loops."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from fabdsl.engine.weights import reward_to_go, transform
 from fabdsl.errors import DataError
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _loop_reward_to_go(r, lengths, beta):
@@ -85,18 +89,35 @@ def test_expected_rewards_follow_the_state_set():
 
 
 def _reward_model(reward):
-    """The paper's POMDP with another reward: `reward(s, a, o)` of the declared symbols."""
+    """models/paper_synthetic.py with another reward, `reward(s, a, o)` of its symbols,
+    compiled."""
     import fabdsl as fd
 
-    model = fd.Model("reward-test", states=fd.States(max=4), discount=0.9)
-    s = model.state
-    a = model.action(fd.Real())
-    o = model.observation(fd.Real())
-    model.observe(o, fd.Normal(loc=s, scale=1))
-    model.act(a, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
-    model.transition(fd.NearestRank(target=s + a))
-    model.reward(reward(s, a, o))
-    return model
+    declaration = fd.load_model(ROOT / "models" / "paper_synthetic.py").declaration
+    (a,), (o,) = (declaration.variables[role].symbols for role in ("action", "observation"))
+    declaration.reward(reward(declaration.state, a, o))
+    return fd.load_model(declaration)
+
+
+def _check_expected_rewards(model, by_hand, seed: int, n: int, T: int, value_sets,
+                            tol: float) -> None:
+    """`step_rewards` of random posteriors over each state set in `value_sets`, on random
+    logs of n sequences of up to T steps, against ``by_hand(s, a, o)`` averaged under q."""
+    import fabdsl as fd
+
+    rng = np.random.default_rng(seed)
+    arrays = {"observations": rng.normal(2.0, 1.5, (n, T)), "actions": rng.normal(0, 1, (n, T)),
+              "lengths": rng.integers(1, T + 1, n)}
+    data = fd.load_data(arrays, model)
+    bound = model.bind(data)
+    a, o = np.nan_to_num(data.actions[..., 0]), np.nan_to_num(data.observations[..., 0])
+    for values in value_sets:
+        values = np.array(values)
+        q = rng.dirichlet(np.ones(len(values)), size=(n, T)) * data.mask[..., None]
+        table = by_hand(values[None, None, :], a[..., None], o[..., None])
+        expected = (q * table).sum(-1) * data.mask
+        np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=tol,
+                                   atol=tol)
 
 
 @pytest.mark.parametrize("name, reward, by_hand, separable", [
@@ -113,24 +134,10 @@ def _reward_model(reward):
 def test_expected_reward_of_any_expression(name, reward, by_hand, separable):
     """E_q[r] per step, the separable rewards by their state and data terms and the
     others from the (n, T, K) table, against the reward evaluated by hand."""
-    import fabdsl as fd
-
-    model = fd.load_model(_reward_model(reward))
+    model = _reward_model(reward)
     assert (model.reward_split is not None) is separable, name
-    rng = np.random.default_rng(1)
-    n, T = 6, 11
-    arrays = {"observations": rng.normal(2.0, 1.5, (n, T)), "actions": rng.normal(0, 1, (n, T)),
-              "lengths": rng.integers(1, T + 1, n)}
-    data = fd.load_data(arrays, model)
-    bound = model.bind(data)
-    a, o = np.nan_to_num(data.actions[..., 0]), np.nan_to_num(data.observations[..., 0])
-    for values in ([1.0, 2.0, 3.0, 4.0], [1.0, 3.0], [2.0]):
-        values = np.array(values)
-        q = rng.dirichlet(np.ones(len(values)), size=(n, T)) * data.mask[..., None]
-        table = by_hand(values[None, None, :], a[..., None], o[..., None])
-        expected = (q * table).sum(-1) * data.mask
-        np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=1e-12,
-                                   atol=1e-12)
+    _check_expected_rewards(model, by_hand, 1, 6, 11,
+                            ([1.0, 2.0, 3.0, 4.0], [1.0, 3.0], [2.0]), 1e-12)
 
 
 hypothesis = pytest.importorskip("hypothesis")
@@ -168,18 +175,7 @@ def test_expected_reward_of_random_rewards(terms, coupled):
     import fabdsl as fd
 
     try:
-        model = fd.load_model(_reward_model(reward))
+        model = _reward_model(reward)
     except fd.ModelError:  # terms that cancel to a constant: a reward without the state
         return
-    rng = np.random.default_rng(len(terms))
-    n, T = 4, 9
-    arrays = {"observations": rng.normal(2.0, 1.5, (n, T)), "actions": rng.normal(0, 1, (n, T)),
-              "lengths": rng.integers(1, T + 1, n)}
-    data = fd.load_data(arrays, model)
-    bound = model.bind(data)
-    a, o = np.nan_to_num(data.actions[..., 0]), np.nan_to_num(data.observations[..., 0])
-    values = np.array([1.0, 2.5, 4.0])
-    q = rng.dirichlet(np.ones(3), size=(n, T)) * data.mask[..., None]
-    table = by_hand(values[None, None, :], a[..., None], o[..., None]) * np.ones(3)
-    expected = (q * table).sum(-1) * data.mask
-    np.testing.assert_allclose(bound.step_rewards(values, q), expected, rtol=1e-10, atol=1e-10)
+    _check_expected_rewards(model, by_hand, len(terms), 4, 9, ([1.0, 2.5, 4.0],), 1e-10)

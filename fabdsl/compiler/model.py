@@ -271,6 +271,7 @@ class BoundModel:
         self.weight_options = compiled.weights
         self.reward_source = self._reward_source()
         self._fixed_rewards = None
+        self._reward_columns = None  # `_reward_data`
         self._reward_terms = None  # the data terms of a separable reward (r_0, h_1, ...)
         self._table_for, self._table = None, None
 
@@ -310,14 +311,20 @@ class BoundModel:
         return self.reward_source != "none"
 
     def _reward_args(self, values):
-        data = self.data
         n, T = self.mask.shape
-        args = [values[None, None, :]]
-        if data.actions is not None:
-            args += [data.actions[:, :, j, None] for j in range(data.actions.shape[2])]
-        obs = np.nan_to_num(data.observations)  # padding only: missing values were refused
-        args += [obs[:, :, j, None] for j in range(obs.shape[2])]
-        return args, (n, T, len(values))
+        return [values[None, None, :], *self._reward_data()], (n, T, len(values))
+
+    def _reward_data(self) -> list[np.ndarray]:
+        """The reward's action and observation columns, (n, T, 1) each, made once."""
+        if self._reward_columns is None:
+            data = self.data
+            cols = []
+            if data.actions is not None:
+                cols += [data.actions[:, :, j, None] for j in range(data.actions.shape[2])]
+            obs = np.nan_to_num(data.observations)  # padding only: missing values refused
+            cols += [obs[:, :, j, None] for j in range(obs.shape[2])]
+            self._reward_columns = cols
+        return self._reward_columns
 
     def _rewards_without_state(self):
         self._check_reward_inputs()
@@ -349,8 +356,7 @@ class BoundModel:
         n, T, K = q.shape
         G = np.stack([broadcast(g(values), (K,)) for g in g_fn], axis=1)  # (K, M)
         if self._reward_terms is None:
-            args, _ = self._reward_args(values[:1])
-            data = [a[..., 0] for a in args[1:]]
+            data = [c[..., 0] for c in self._reward_data()]
             self._reward_terms = [broadcast(h(*data), (n, T)) for h in data_terms]
         rest, *h = self._reward_terms
         qg = (q.reshape(-1, K) @ G).reshape(n, T, -1)

@@ -67,15 +67,6 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
     return stats, S, objective, roots
 
 
-def _full(value, shape: tuple) -> np.ndarray:
-    """`broadcast` (a lambdified result at the full shape), without numpy's broadcast_to
-    where the value is a float array of that shape already (a few us a call, a dozen
-    calls an M-step)."""
-    if type(value) is np.ndarray and value.shape == shape and value.dtype == np.float64:
-        return value
-    return broadcast(value, shape)
-
-
 class ClosedFormMStep:
     """Evaluate the solved roots from weighted sufficient statistics."""
 
@@ -128,7 +119,7 @@ class ClosedFormMStep:
                 total = column_sums(weights) if total is None else total
                 out.append(broadcast(fn(0.0, values[:, None]), (K, width)) * total[:, None])
             elif uses_state or self.centred:
-                h = _full(fn(y, values[:, None, None]), shape)
+                h = broadcast(fn(y, values[:, None, None]), shape)
                 if by_state is None:
                     # one transposed copy for all such statistics, then a BLAS product per
                     # state: 2.5 times faster than einsum over the (N, K) weights' strides
@@ -161,7 +152,7 @@ class ClosedFormMStep:
             # the statistics without the data come from `total` here: the parts do not sum
             # the weights a second time
             S_vals = reduce("statistics", centres, False)
-            S_vals = [_full(fn(0.0, values[:, None]), shape) * total[:, None]
+            S_vals = [broadcast(fn(0.0, values[:, None]), shape) * total[:, None]
                       if S is None else S
                       for S, (fn, _, _) in zip(S_vals, self._stat_fns, strict=True)]
         else:
@@ -172,10 +163,10 @@ class ClosedFormMStep:
         best_obj = np.full(shape, -np.inf)
         with np.errstate(all="ignore"):
             for root_fn in self._root_fns:
-                raw = [_full(v, shape).astype(float) for v in root_fn(*S_vals, sv, centres)]
+                raw = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv, centres)]
                 cand = fam.symbol_arrays(fam.project(fam.params_from_symbols(raw), floor))
                 ok = functools.reduce(operator.and_, [np.isfinite(c) for c in cand])
-                obj = _full(self._objective_fn(*S_vals, sv, centres, *cand), shape)
+                obj = broadcast(self._objective_fn(*S_vals, sv, centres, *cand), shape)
                 take = ok & np.isfinite(obj) & (obj > best_obj)
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)

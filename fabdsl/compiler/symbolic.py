@@ -29,9 +29,7 @@ def lambdify(args: Sequence[sp.Symbol], expr):
 def _needs_scipy(expr) -> bool:
     """Whether scipy's printer writes any of `expr` (an expression, or nested sequences
     and matrices of them) with a scipy function; its constants (``pi``) are numpy's too."""
-    if isinstance(expr, (list, tuple)):
-        return any(_needs_scipy(e) for e in expr)
-    if isinstance(expr, sp.MatrixBase):
+    if isinstance(expr, (list, tuple, sp.MatrixBase)):
         return any(_needs_scipy(e) for e in expr)
     from sympy.printing.numpy import SciPyPrinter
 
@@ -68,5 +66,9 @@ def split_statistics(expr: sp.Expr, params: Sequence[sp.Symbol]):
 
 
 def broadcast(value, shape) -> np.ndarray:
-    """A lambdified result at the full shape (a constant expression returns a scalar)."""
+    """A lambdified result at the full shape (a constant expression returns a scalar), to
+    be read only: a float array of that shape already is returned as it is, without
+    numpy's broadcast_to (a few us a call, a dozen calls an M-step)."""
+    if type(value) is np.ndarray and value.shape == shape and value.dtype == np.float64:
+        return value
     return np.broadcast_to(np.asarray(value, dtype=float), shape)

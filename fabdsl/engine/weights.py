@@ -38,7 +38,7 @@ def _backward_recursion(rewards, mask, discount, out):
             if mask[i, t]:
                 acc = rewards[i, t] + discount * acc
                 out[i, t] = acc
-            else:  # padding: no reward, and no value
+            else:  # padding: a zero reward added as the filter adds it, and no value
                 acc = 0.0 + discount * acc
                 out[i, t] = 0.0
 
