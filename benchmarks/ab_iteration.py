@@ -11,7 +11,7 @@ start, from the previous log-densities), and the versions alternate in rounds of
 `Engine.iterate`, and the criterion after one iteration (equal to the bit, or nearly).
 
     python benchmarks/ab_iteration.py 787dd5a WORKTREE [--n 400 --T 30] [--rounds 40]
-        [--threads 1] [--criterion ml] [--clock process]
+        [--threads 1] [--criterion ml] [--clock process] [--kernel compiled]
 
 ``--threads 1`` (the default) times the kernel on the calling thread: process time is
 then the iteration's CPU time. Each version compiles its kernel once (into its copy), if
@@ -56,7 +56,7 @@ def export(revision: str, target: Path) -> None:
                 out.write_bytes(tar.extractfile(member).read())
 
 
-def runner(package: str, x, lengths, params, criterion: str):
+def runner(package: str, x, lengths, params, criterion: str, kernel: str = "compiled"):
     """One `Engine.iterate` of version `package` (engine_runner's), and its criterion."""
     import numpy as np
 
@@ -71,7 +71,7 @@ def runner(package: str, x, lengths, params, criterion: str):
     model = fd.load_model(m)
     engine = fabps.Engine(model.bind(fd.load_data({"observations": x, "lengths": lengths},
                                                   model)),
-                          fabps.FitOptions(criterion=criterion, kernel="compiled",
+                          fabps.FitOptions(criterion=criterion, kernel=kernel,
                                            shrink_threshold=0.0))
     states = np.arange(K)
     start = {"emissions": [{"loc": params["means"][:, None], "scale": params["sds"][:, None]}],
@@ -96,6 +96,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="numba threads")
     parser.add_argument("--criterion", default="ml")
     parser.add_argument("--clock", choices=("process", "wall"), default="process")
+    parser.add_argument("--kernel", choices=("compiled", "fused"), default="compiled")
     args = parser.parse_args()
     os.environ["NUMBA_NUM_THREADS"] = str(args.threads)  # before numba is imported
     sys.path.insert(0, str(HERE))
@@ -112,7 +113,7 @@ def main() -> None:
         runs = []
         for i, revision in enumerate(args.revisions):
             export(revision, Path(tmp) / f"fabdsl_v{i}")
-            one = runner(f"fabdsl_v{i}", x, lengths, params, args.criterion)
+            one = runner(f"fabdsl_v{i}", x, lengths, params, args.criterion, args.kernel)
             for _ in range(50):  # warm: caches, allocator
                 one()
             runs.append((revision, one, []))
@@ -123,6 +124,7 @@ def main() -> None:
                     one()
                 times.append((clock() - t0) / args.per_round / 1e6)
         print(f"{args.n} x {args.T}, K = {len(params['means'])}, criterion {args.criterion}, "
+              f"{args.kernel} kernel, "
               f"{args.threads} numba thread(s), {args.clock} time, {args.rounds} rounds of "
               f"{args.per_round}: ms per iteration")
         for revision, one, times in runs:

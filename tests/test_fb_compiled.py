@@ -131,6 +131,39 @@ def test_indexed_against_brute_force(mode):
     np.testing.assert_allclose(counts, counts_ref, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("case", ["flat", "sticky against the data", "mixed"])
+def test_rescaling_where_the_sums_leave_their_range(case, mode):
+    """The recursions rescale their vectors only when a sum leaves [LOW, HIGH]
+    (fb_passes). "flat": emissions nearly equal, so a sum shrinks slowly and goes
+    hundreds of steps unrescaled; "sticky against the data": a chain that stays put where
+    the data say move, so every step's sum is below 1e-40 and every step rescales; "mixed":
+    runs of both, and a state impossible on some steps. Against the numpy version, which
+    normalises every step."""
+    rng = np.random.default_rng(21)
+    n, T, K = 3, 3000, 4
+    if case == "flat":
+        log_e = 1e-3 * rng.normal(size=(n, T, K))
+        A = _stochastic(rng, (1, K, K))
+    else:
+        A = np.full((1, K, K), 1e-45)
+        A[0][np.diag_indices(K)] = 1.0
+        A /= A.sum(axis=-1, keepdims=True)
+        states = np.arange(T) % K  # the data move every step
+        log_e = np.full((n, T, K), -200.0)
+        log_e[:, np.arange(T), states] = 0.0
+        if case == "mixed":
+            log_e[:, 1000:2000] = 1e-3 * rng.normal(size=(n, 1000, K))
+            log_e[1, 1500:1700:7, 2] = -np.inf
+    log_p0 = np.log(_stochastic(rng, K))
+    lengths = np.array([T, T - 1, 977])
+    q, log_z, counts = forward_backward_indexed(log_e, log_p0, A, None, lengths)
+    q_ref, log_z_ref, counts_ref = _numpy_fb(log_e, log_p0, A, None, lengths)
+    np.testing.assert_allclose(log_z, log_z_ref, rtol=1e-12)
+    np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(counts, counts_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(q[0].sum(axis=-1), 1.0, rtol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def long_problem():
     """T = 200 000, K = 3, with the numpy version's results (computed once: ~3 s)."""

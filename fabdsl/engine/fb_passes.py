@@ -23,6 +23,14 @@ import math
 import numpy as np
 
 TINY = 1e-300  # same floor on the per-step normaliser as forward_backward.py
+# The recursions' vectors are rescaled only when their sum leaves [LOW, HIGH], not at every
+# step: a step's division then leaves the step-to-step dependency chain (its sum and test
+# run beside it, the branch predicted), which took a third off the forward pass at K = 8.
+# Every use of a stored vector is normalised where it is used (a posterior by its own sum,
+# a pair by its step's), so the scale matters only to log Z, which adds the logarithm of
+# each rescaling. The range keeps an entry 1e-270 below its vector's sum a normal float.
+LOW = 1e-30
+HIGH = 1e30
 FLUSH = 512  # steps summed into local accumulators before they are added to the totals
 BLOCK = 256  # steps whose exponentials are taken together (2 x 16 KiB scratch at K = 8)
 
@@ -47,6 +55,7 @@ _FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}}
 _JIT = {
     "_exp_inplace": {"fastmath": {"contract"}},
     "_neumaier": {},
+    "_rescale": {},
     "_flush": {},
     "_flush_all": {},
     "_emissions": _FAST,
@@ -104,6 +113,15 @@ def _neumaier(total, comp, v):
     return tmp, comp
 
 
+def _rescale(v, c, total, comp):
+    """v /= c (floored at TINY), log c added to the compensated sum (total, comp)."""
+    c = max(c, TINY)
+    inv = 1.0 / c
+    for k in range(v.size):
+        v[k] *= inv
+    return _neumaier(total, comp, math.log(c))
+
+
 def _flush(local, total):
     """total += local; local = 0 (two-level summation keeps long sums accurate)."""
     flat_l = local.reshape(-1)
@@ -137,16 +155,15 @@ def _emissions(src, K, t0, nb, z, lz, bits, shift):
 
 
 def _forward_first(m, src, p0, AT, row, store, carry, z, lz, bits, shift, vec):
-    """Forward over steps [0, m): store[t] = alpha_t (sums to 1), carry[0] = alpha_{m-1}.
+    """Forward over steps [0, m): store[t] = alpha_t up to a scale (see LOW), carry[0] =
+    alpha_{m-1} (sums to 1).
 
-    Returns the sum of the steps' log normalisers (shifts included). alpha_{t-1} stays
-    unnormalised until step t's product with AT (A transposed: a contiguous dot product
-    per state) is formed, which takes the division off the step-to-step dependency chain.
+    Returns the sum of the steps' log normalisers (shifts included). The product with AT
+    (A transposed) is a contiguous dot product per state.
     """
     K = AT.shape[1]
     M = AT.shape[0]
     b = vec[0]
-    inv = 1.0
     total = 0.0
     comp = 0.0
     for t0 in range(0, m, BLOCK):
@@ -164,18 +181,19 @@ def _forward_first(m, src, p0, AT, row, store, carry, z, lz, bits, shift, vec):
                     for i in range(K):
                         acc += store[t - 1, i] * AT[mt, k, i]
                     b[k] = acc
-                for k in range(K):
-                    store[t - 1, k] *= inv
             c = 0.0
             for k in range(K):
-                a = b[k] * (z[j * K + k] * inv)
+                a = b[k] * z[j * K + k]
                 store[t, k] = a
                 c += a
-            c = max(c, TINY)
-            inv = 1.0 / c
-            total, comp = _neumaier(total, comp, shift[j] + math.log(c))
+            total, comp = _neumaier(total, comp, shift[j])
+            if not (LOW <= c <= HIGH):
+                total, comp = _rescale(store[t], c, total, comp)
+    c = 0.0
     for k in range(K):
-        store[m - 1, k] *= inv
+        c += store[m - 1, k]
+    total, comp = _rescale(store[m - 1], c, total, comp)
+    for k in range(K):
         carry[0, k] = store[m - 1, k]
     return total + comp
 
@@ -183,8 +201,8 @@ def _forward_first(m, src, p0, AT, row, store, carry, z, lz, bits, shift, vec):
 def _backward_second(m, L, src, A, row, store, carry, z, lz, bits, shift, vec):
     """Backward over steps [m, L): store[t] = beta_t, carry[1] = beta_{m-1}.
 
-    Each beta is rescaled to sum 1: any scale will do, the posteriors formed from it are
-    normalised step by step.
+    beta is rescaled when its sum leaves [LOW, HIGH]: any scale will do, the posteriors
+    formed from it are normalised step by step.
     """
     K = A.shape[1]
     M = A.shape[0]
@@ -210,9 +228,8 @@ def _backward_second(m, L, src, A, row, store, carry, z, lz, bits, shift, vec):
                     acc += A[mt, i, k] * w[k]
                 beta[i] = acc
                 total += acc
-            r = 1.0 / max(total, TINY)
-            for i in range(K):
-                beta[i] *= r
+            if not (LOW <= total <= HIGH):
+                _rescale(beta, total, 0.0, 0.0)
         end = t0
     for k in range(K):
         carry[1, k] = beta[k]
@@ -224,7 +241,8 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
 
     beta_t is store[t] (from _backward_second). With pred = alpha_{t-1} A and
     w = e_t * beta_t: gamma_t = pred * w / Z and xi_t = alpha_{t-1} (x) w * A / Z, where
-    Z = pred . w. Returns the sum of the steps' log normalisers.
+    Z = pred . w (both free of alpha's scale). Returns the sum of the steps' log
+    normalisers.
     """
     K = AT.shape[1]
     M = AT.shape[0]
@@ -235,7 +253,6 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
     g = vec[5]
     for k in range(K):
         ap[k] = carry[0, k]
-    inv = 1.0
     total = 0.0
     comp = 0.0
     since = 0
@@ -249,9 +266,9 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
                 acc = 0.0
                 for i in range(K):
                     acc += ap[i] * AT[mt, k, i]
-                pred[k] = acc * inv
+                pred[k] = acc
             for k in range(K):
-                an[k] = ap[k] * inv
+                an[k] = ap[k]
             c = 0.0
             norm = 0.0
             for k in range(K):
@@ -275,14 +292,18 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
                     ai = an[i] * ig
                     for k in range(K):
                         lo[mt, i, k] += ai * w[k]
-            c = max(c, TINY)
-            inv = 1.0 / c
-            total, comp = _neumaier(total, comp, shift[j] + math.log(c))
+            total, comp = _neumaier(total, comp, shift[j])
+            if not (LOW <= c <= HIGH):
+                total, comp = _rescale(ap, c, total, comp)
             since += 1
             if since == FLUSH:
                 _flush_all(lo, outer, la, ltot, ls, stot)
                 since = 0
     _flush_all(lo, outer, la, ltot, ls, stot)
+    c = 0.0
+    for k in range(K):
+        c += ap[k]
+    total, comp = _rescale(ap, c, total, comp)
     return total + comp
 
 
@@ -292,7 +313,7 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
 
     alpha_t is store[t] (from _forward_first). gamma_t = alpha_t * beta_t normalised; for
     t >= 1, with w = e_t * beta_t and b' = A w: xi_t = alpha_{t-1} (x) w * A / Z where
-    Z = alpha_{t-1} . b', and beta_{t-1} = b' rescaled to sum 1.
+    Z = alpha_{t-1} . b', and beta_{t-1} = b' (rescaled when its sum leaves [LOW, HIGH]).
 
     The blocks are _forward_first's, last first. `held`: the scratch still holds the
     emissions of the last one, as _forward_first over [0, m) left them on this thread;
@@ -343,9 +364,10 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
                         ai = store[t - 1, i] * iz
                         for k in range(K):
                             lo[mt, i, k] += ai * w[k]
-                r = 1.0 / max(total, TINY)
                 for i in range(K):
-                    beta[i] = bp[i] * r
+                    beta[i] = bp[i]
+                if not (LOW <= total <= HIGH):
+                    _rescale(beta, total, 0.0, 0.0)
             take(src, t, j * K, g, ig, lz, la, ls)
             if keep:
                 for k in range(K):
