@@ -339,7 +339,8 @@ def read_result(path: str | Path, what: str = "result file") -> dict:
     Returns
     -------
     dict
-        The file's object; it must have ``states`` (else a `FabdslError`).
+        The file's object; its ``states`` must be a non-empty list of objects, one per
+        state (else a `FabdslError`: every reader of the file walks that list).
     """
     path = Path(path)
     try:
@@ -350,4 +351,14 @@ def read_result(path: str | Path, what: str = "result file") -> dict:
         raise FabdslError(f"{what} {path}: not a readable JSON file ({exc})") from None
     if not isinstance(obj, dict) or "states" not in obj:
         raise FabdslError(f"{what} {path}: expected a JSON object with 'states'")
+    states = obj["states"]
+    if not (isinstance(states, list) and states and all(isinstance(s, dict) for s in states)):
+        raise FabdslError(f"{what} {path}: 'states' must be a non-empty list of objects, one "
+                          f"per state (docs/file-formats.md); got {_shown(states)}")
     return obj
+
+
+def _shown(value) -> str:
+    """A short description of a JSON value, for an error message."""
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."

@@ -287,10 +287,13 @@ def test_a_corrupted_result_file_fails_cleanly(valid_files, tmp_path_factory, ca
     bad.write_text(text)
     out = folder / "sim.npz"
     out.write_bytes(b"previous")
+    # drawn before the tally: a draw past the end of hypothesis's buffer abandons the
+    # example, which would count as tried and not handled
+    plot = data.draw(st.booleans())
     TALLY["corrupted result: tried"] += 1
     _run_cli(["simulate", MODELS["paper_synthetic"], "--params", bad, "--n", "2", "--T", "3",
               "-o", out], out, capsys)
-    if data.draw(st.booleans()):
+    if plot:
         pytest.importorskip("matplotlib")
         _run_cli(["plot", bad, "--out", folder], None, capsys)
     TALLY["corrupted result: handled cleanly"] += 1

@@ -279,6 +279,11 @@ def test_a_model_file_that_exits_is_an_error(capsys, tmp_path, synthetic, comman
     lambda r: r["states"][0].update(policy={"loc": None, "scale": 1}),
     lambda r: r["states"][0].update(policy={"components": None}),
     lambda r: r.update(events=[None]),
+    # found by tests/test_fuzz.py (FABDSL_FUZZ=long): the states list itself malformed
+    lambda r: r.update(states=None),
+    lambda r: r.update(states=[]),
+    lambda r: r.update(states=[None]),
+    lambda r: r.update(states={"value": 1}),
 ])
 def test_plot_on_a_malformed_result_is_an_error(capsys, tmp_path, synthetic, damage):  # noqa: F811
     pytest.importorskip("matplotlib")
