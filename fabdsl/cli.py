@@ -9,6 +9,7 @@ at any point ends the run the same way.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -49,12 +50,18 @@ def _main(argv) -> int:
     try:
         return args.run(args) or 0
     except FabdslError as exc:
-        print(f"fabdsl: error: {exc}", file=sys.stderr)
+        print(f"fabdsl: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except SystemExit as exc:  # a model file that exits: an error, not a silent success
         print(f"fabdsl: error: the run was ended by sys.exit({exc.code!r}) before it "
               f"finished; nothing was written", file=sys.stderr)
         return 2
+
+
+def one_line(message: str) -> str:
+    """`message` on one line: a library's text quoted in it (a parser's, say) may hold line
+    breaks, and an error is one line of standard error."""
+    return re.sub(r"\s*\n\s*", " ", message.strip())
 
 
 def _seed(text: str) -> int:

@@ -1,7 +1,7 @@
 """Property-based tests (hypothesis) of issue 14: random valid models and data never crash
 a fit or give NaN, the same seed gives the same result, and random corruptions of valid
-data, model and result files always end in a `FabdslError` (exit 2, one line, no
-traceback) with ``--out`` untouched.
+data (.npz and tables: CSV, TSV, Parquet), model and result files always end in a
+`FabdslError` (exit 2, one line, no traceback) with ``--out`` untouched.
 
 The default run is bounded to about a minute: few examples, small K and data, one restart,
 and a fixed sequence of examples (``derandomize``) so that a fresh clone runs the same
@@ -16,6 +16,7 @@ cases. A longer, random run on demand::
 from __future__ import annotations
 
 import collections
+import io
 import json
 import math
 import os
@@ -207,6 +208,74 @@ def test_a_corrupted_data_file_fails_cleanly(valid_files, tmp_path_factory, caps
     TALLY["corrupted .npz: tried"] += 1
     _run_cli(["fit", MODELS["paper_synthetic"], bad, "--out", out, *FIT], out, capsys)
     TALLY["corrupted .npz: handled cleanly"] += 1
+
+
+CELL_EDITS = ["", "nan", "inf", "-inf", "1e400", "x", "NA", "1,5", '"', "0x10", "True", " 1",
+              "1e-320", "-0", "9" * 30]
+
+
+@pytest.fixture(scope="module")
+def valid_table(valid_files, tmp_path_factory):
+    """The valid data file's steps as CSV text, one row per step (issue 13's long format)."""
+    pd = pytest.importorskip("pandas")
+    folder = tmp_path_factory.mktemp("table")
+    (folder / "d.npz").write_bytes(valid_files["data"])
+    with np.load(folder / "d.npz") as npz:
+        o, a = npz["observations"], npz["actions"]
+    n, T = o.shape
+    df = pd.DataFrame({"trial": np.repeat(np.arange(n), T), "time": np.tile(np.arange(T), n),
+                       "o": o.ravel(), "a": a.ravel()})
+    return df.to_csv(index=False)
+
+
+@fuzz_settings(15)
+@given(st.data())
+def test_a_corrupted_table_file_fails_cleanly(valid_table, tmp_path_factory, capsys, data):
+    """Cells replaced by junk, rows deleted or duplicated, a column dropped, bytes
+    corrupted; as CSV, TSV or Parquet: a fit, or one clean line, --out untouched."""
+    pd = pytest.importorskip("pandas")
+    lines = valid_table.splitlines()
+    how = data.draw(st.sampled_from(["cell", "row", "duplicate", "column", "bytes"]))
+    if how == "cell":
+        i = data.draw(st.integers(0, len(lines) - 1))
+        cells = lines[i].split(",")
+        cells[data.draw(st.integers(0, len(cells) - 1))] = data.draw(st.sampled_from(CELL_EDITS))
+        lines[i] = ",".join(cells)
+    elif how in ("row", "duplicate"):
+        i = data.draw(st.integers(0, len(lines) - 1))
+        if how == "row":
+            del lines[i]
+        else:
+            lines.insert(i, lines[i])
+    elif how == "column":
+        j = data.draw(st.integers(0, 3))
+        lines = [",".join(c for k, c in enumerate(line.split(",")) if k != j) for line in lines]
+    text = ("\n".join(lines) + "\n").encode()
+    if how == "bytes":
+        text = _corrupt(data.draw, text)
+    kind = data.draw(st.sampled_from(["csv", "tsv", "parquet"]))
+    folder = tmp_path_factory.mktemp("table")
+    bad = folder / f"bad.{kind}"
+    if kind == "csv":
+        bad.write_bytes(text)
+    else:
+        try:  # the damaged CSV's table, if pandas reads it, written in the other format
+            df = pd.read_csv(io.BytesIO(text))
+        except Exception:
+            return
+        if kind == "tsv":
+            df.to_csv(bad, index=False, sep="\t")
+        else:
+            try:
+                df.to_parquet(bad)
+            except Exception:  # a column of mixed types pyarrow cannot write
+                return
+    out = folder / "result.json"
+    out.write_text("previous")
+    TALLY["corrupted table: tried"] += 1
+    _run_cli(["fit", MODELS["paper_synthetic"], bad, "--sequence", "trial", "--order", "time",
+              "--out", out, *FIT], out, capsys)
+    TALLY["corrupted table: handled cleanly"] += 1
 
 
 MODEL_EDITS = ["", "0", "-1", "1e400", "nan", "None", "'x'", "[]", "fd", "s", "(", "import os",

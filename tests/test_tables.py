@@ -279,6 +279,16 @@ def test_the_cli_reports_a_bad_table_in_one_line(tmp_path, capsys):
     assert "column 'a' has NaN or infinity at sequence 1, step 1 (table row 1, line 3)" in err
 
 
+def test_a_parser_error_is_reported_on_one_line(tmp_path, capsys):
+    """pandas' C parser ends its message with a line break (found by tests/test_fuzz.py)."""
+    (tmp_path / "d.csv").write_text("trial,o,a\n1,1.0,0.1\n1,2.0,0.3,4,5\n")
+    assert main(["fit", SYNTHETIC, str(tmp_path / "d.csv"), "--sequence", "trial",
+                 *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("fabdsl: error:"), err
+    assert "cannot be read as a CSV table (ParserError:" in err and "saw 5)" in err
+
+
 def test_sequence_ids_of_mixed_types_are_grouped():
     model = fd.load_model(SYNTHETIC)
     df = pd.DataFrame({"id": ["x", 3, "x", 3], "o": [1.0, 2.0, 3.0, 4.0], "a": [0.0] * 4},

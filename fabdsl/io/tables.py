@@ -74,8 +74,9 @@ def read_table(path: str | Path):
                         f"names and one row per step") from None
     except Exception as exc:  # noqa: BLE001 - parsers raise many types on a damaged file
         kind = "Parquet" if suffix in PARQUET_SUFFIXES else "CSV"
+        detail = " ".join(str(exc).split())  # pandas' C parser ends its text with "\n"
         raise DataError(f"{what}: cannot be read as a {kind} table "
-                        f"({type(exc).__name__}: {exc})") from None
+                        f"({type(exc).__name__}: {detail})") from None
 
 
 @dataclass
