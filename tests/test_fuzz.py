@@ -345,7 +345,8 @@ def _damage_json(draw, obj):
 @fuzz_settings(20)
 @given(st.data())
 def test_a_corrupted_result_file_fails_cleanly(valid_files, tmp_path_factory, capsys, data):
-    """A damaged result or truth file read by `simulate --params` and by `plot`."""
+    """A damaged result or truth file read by `simulate --params`, `decode --params`,
+    `evaluate --data` (off-policy, the file as fit and behaviour) and `plot`."""
     folder = tmp_path_factory.mktemp("result")
     bad = folder / "bad.json"
     if data.draw(st.booleans()):
@@ -359,9 +360,22 @@ def test_a_corrupted_result_file_fails_cleanly(valid_files, tmp_path_factory, ca
     # drawn before the tally: a draw past the end of hypothesis's buffer abandons the
     # example, which would count as tried and not handled
     plot = data.draw(st.booleans())
+    reader = data.draw(st.sampled_from(["simulate", "decode", "evaluate"]))
     TALLY["corrupted result: tried"] += 1
-    _run_cli(["simulate", MODELS["paper_synthetic"], "--params", bad, "--n", "2", "--T", "3",
-              "-o", out], out, capsys)
+    model = MODELS["paper_synthetic"]
+    if reader == "simulate":
+        _run_cli(["simulate", model, "--params", bad, "--n", "2", "--T", "3", "-o", out], out,
+                 capsys)
+    else:
+        logs = folder / "logs.npz"
+        logs.write_bytes(valid_files["data"])
+        if reader == "decode":
+            _run_cli(["decode", model, logs, "--params", bad, "-o", out], out, capsys)
+        else:
+            report = folder / "report.json"
+            report.write_text("previous")
+            _run_cli(["evaluate", bad, "--model", model, "--data", logs, "--boot", "20",
+                      "--json", report], report, capsys)
     if plot:
         pytest.importorskip("matplotlib")
         _run_cli(["plot", bad, "--out", folder], None, capsys)
