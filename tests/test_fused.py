@@ -412,15 +412,15 @@ def test_impossible_state_counts_zero_in_expected():
 # ---- several emissions in one pass ----------------------------------------------------------
 
 
-def _check_several(names, weighted, missing, seed):
+def _check_several(names, weighted, missing, seed, lengths=(9, 0, 1, 6, 2, 9, 4)):
     """Emissions `names` (of PROBLEMS) in one pass against the numpy path: the log
     emission is the sum over emissions of log f + tilt, times w_t for a weighted one, plus
     the depart term; a weighted emission's occupancy and statistics carry w_t, as the
     numpy path's w q does. `missing`: each emission's own missing rows (not dense), else
     none (dense)."""
     rng = np.random.default_rng(seed)
-    lengths = np.array([9, 0, 1, 6, 2, 9, 4])
-    n, T, K, M = len(lengths), 9, 3, 2
+    lengths = np.array(lengths)
+    n, T, K, M = len(lengths), int(lengths.max()), 3, 2
     values = np.arange(1.0, K + 1)
     mask = np.arange(T)[None, :] < lengths[:, None]
     emissions, passes = [], []
@@ -494,6 +494,25 @@ def test_weighted_emission_without_free_parameters():
     after an observation with statistics: the weighted emission's offset, and its E_q[w log f]
     from the sums."""
     _check_several(["normal (gaussian_hmm.py)", "normal fixed"], [False, True], True, 15)
+
+
+# The passes hand the reader a block's posteriors at once (fb_driver: `take`): blocks of
+# 256 steps, flushes every 512, a long sequence split between two threads
+BLOCK_LENGTHS = {"chunks": (700, 0, 1, 257, 256, 513), "split": (1300,)}
+
+
+@pytest.mark.parametrize("mode", ["serial", "threads"])
+@pytest.mark.parametrize("layout", ["chunks", "split"])
+def test_blocks_of_posteriors(mode, layout, monkeypatch):
+    """Lengths across the block and flush boundaries, missing rows, a weighted emission
+    after one with statistics: each sum of the reader's blocks against the numpy path."""
+    if mode == "threads":
+        monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
+        monkeypatch.setattr(fb_driver, "ADAPT", False)
+    _check_several(["normal (gaussian_hmm.py)", "poisson (user family)"], [False, True], True,
+                   16, BLOCK_LENGTHS[layout])
+    fam, got, ref = run_both("categorical", seed=17, lengths=BLOCK_LENGTHS[layout])
+    check_all(fam, got, ref)
 
 
 def test_three_emissions():

@@ -7,10 +7,14 @@ calls two jitted scalar functions generated here from the compiled family,
 
 - ``logpdf(xs, t, coef, k) -> float``: the log-density of row t of a sequence's data xs
   (T, width) for state k, summed over the row's entries;
-- ``stats(xs, t, coef, k, g, out)``: ``out[m, w, k] += g * h_m(xs[t, w])`` for every
-  statistic h_m of the closed-form M-step (on centred data when the M-step is centred),
-  then the log-density's part free of the parameters (all of it for a family without
-  free parameters), whose sum completes E_q[log f].
+- ``stats(xs, t0, nb, coef, k, g, K, out)``: ``out[m, w, k] += sum_j g[j K + k]
+  h_m(xs[t0 + j, w])`` over a block of nb steps, for every statistic h_m of the
+  closed-form M-step (on centred data when the M-step is centred), then the
+  log-density's part free of the parameters (all of it for a family without free
+  parameters), whose sum completes E_q[log f]. A step of weight 0 is skipped (its row
+  may be missing, NaN). The block's sums are held in local variables and added to `out`
+  once: accumulated in `out` step by step, each statistic cost a load and a store per
+  step and state.
 
 In both, everything that does not depend on the data value (the state value, the free
 parameters, the centre, and every subexpression of them alone) is hoisted into per-state
@@ -82,7 +86,8 @@ class FusedFamily:
         ``logpdf(xs, t, coef, k) -> float`` with xs (T, width) and coef (n_coef, width, K)
         C-contiguous float64: state k's log-density of row t.
     stats : numba dispatcher
-        ``stats(xs, t, coef, k, g, out)`` adds ``g * h_m`` to ``out[m, w, k]`` (out is
+        ``stats(xs, t0, nb, coef, k, g, K, out)`` adds ``sum_j g[j K + k] h_m(xs[t0 + j])``
+        (j < nb, steps of weight 0 skipped) to ``out[m, w, k]`` (out is
         (n_stats, width, K)), coef (n_stat_coef, width, K). Without free parameters its
         one statistic is the log-density (so that the pass gives E_q[log f]).
     n_coef, n_stats, n_stat_coef : int
@@ -264,12 +269,29 @@ def _source(logpdf_parts, logpdf_coefs, stat_parts, stat_coefs, x, width: int,
                    f"{where}: log-density")
     lines += ["    return total", ""]
     if stat_parts is not None:
-        lines += ["def stats(xs, t, cr, k, g, out):", loop]
-        lines += _body(stat_parts, stat_coefs,
-                       [f"        out[{m}, w, k] += g * ({{}})" for m in range(len(stat_parts))],
-                       x, f"{where}: statistics")
+        lines += ["def stats(xs, t0, nb, cr, k, g, K, out):", loop]
+        lines += _block_body(stat_parts, stat_coefs, x, f"{where}: statistics")
         lines += ["    return", ""]
     return "\n".join(lines)
+
+
+def _block_body(exprs: list[sp.Expr], coefs: list[sp.Symbol], x: sp.Symbol,
+                what: str) -> list[str]:
+    """The statistics' loop body over one data entry w: the coefficients loaded once, the
+    sums over the block's steps in locals ``_a{m}``, then added to ``out``."""
+    printer = PythonCodePrinter({"strict": True, "fully_qualified_modules": True})
+    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
+    used = set().union(*(e.free_symbols for e in reduced),
+                       *(v.free_symbols for _, v in temps)) if exprs else set()
+    lines = [f"        {c.name} = cr[{j}, w, k]" for j, c in enumerate(coefs) if c in used]
+    lines += [f"        _a{m} = 0.0" for m in range(len(exprs))]
+    lines += ["        for _j in range(nb):", "            _g = g[_j * K + k]",
+              "            if _g != 0.0:", f"                {x.name} = xs[t0 + _j, w]"]
+    lines += [f"                {t.name} = {_print(printer, v, what)}" for t, v in temps]
+    lines += [f"                _a{m} += _g * ({_print(printer, e, what)})"
+              for m, e in enumerate(reduced)]
+    lines += [f"        out[{m}, w, k] += _a{m}" for m in range(len(exprs))]
+    return lines
 
 
 def _module_text(source: str) -> str:
@@ -307,7 +329,7 @@ def _jit(source: str, width: int, n_coef: int, n_stats: int, n_stat_coef: int, w
     def check():
         logpdf(data, 1, np.ones((n_coef, width, 2)), 1)
         if stats is not None:
-            stats(data, 1, np.ones((n_stat_coef, width, 2)), 1, 0.5,
+            stats(data, 0, 2, np.ones((n_stat_coef, width, 2)), 1, np.full(4, 0.5), 2,
                   np.zeros((n_stats, width, 2)))
 
     try:

@@ -58,7 +58,7 @@ def emit(le, t0, nb, lz):
             lz[j * K + k] = le[t0 + j, k]
 
 
-def take(le, t, base, g, ig, lz, la, ls):
+def take(le, t0, nb, post, lz, work, la, ls):
     """Nothing to reduce: the driver writes the posterior to q."""
     return
 
@@ -84,7 +84,9 @@ def _compiled_entries() -> fb_driver.Entries:
         with _lock:
             if _entries is None:
                 _entries = fb_driver.entries(
-                    fb_driver.reader_text(source, emit, take, jit=_JIT), _kernel_dir())
+                    fb_driver.reader_text(source, emit, take, jit=_JIT,
+                                          extra="TAKES = False  # see fb_passes"),
+                    _kernel_dir())
     return _entries
 
 

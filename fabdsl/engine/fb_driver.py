@@ -9,9 +9,13 @@ the passes call:
 - ``source(data, i, L) -> src``: what the reader needs of sequence i (a tuple), from its
   arrays ``data``;
 - ``emit(src, t0, nb, lz)``: ``lz[j K + k] = log e[t0 + j, k]`` for j < nb;
-- ``take(src, t, base, g, ig, lz, la, ls)``: reduce the posterior ``g[k] * ig`` of step t
-  (its log emissions at ``lz[base:]``) into the reader's accumulators la (R, K) and
-  ls (S, W, K), whose shapes the caller chooses.
+- ``take(src, t0, nb, post, lz, work, la, ls)``: reduce the posteriors of a block of nb
+  steps from t0, ``post[j K + k]`` of step t0 + j (their log emissions at
+  ``lz[j K + k]``), into the reader's accumulators la (R, K) and ls (S, W, K), whose
+  shapes the caller chooses; ``work`` (as long as post) is scratch for it. Called once per
+  block, not per step: summed state by state over the block, a reduction's accumulators
+  stay in registers (per step, each was a load and a store: 0.29 against 0.15 s a pass
+  over 10^6 steps at K = 8, the Gaussian's five statistics).
 
 The passes themselves write the posteriors (``keep``: the store is then the output q) and
 the transition counts (``pairs``). :func:`entries` instantiates the passes for a reader's

@@ -6,8 +6,10 @@ two jitted scalar functions per emission instead of an (n, T, K) log-emission ar
 
 - ``logpdf(xs, t, coef, k) -> float``, the log-density of row t of a sequence's data xs
   (T, width) for state k;
-- ``stats(xs, t, stat_coef, k, g, out)``, which adds g times each sufficient statistic of
-  row t to ``out[:, :, k]`` (out is (n_stats, width, K)).
+- ``stats(xs, t0, nb, stat_coef, k, g, K, out)``, which adds to ``out[:, :, k]`` (out is
+  (n_stats, width, K)) each sufficient statistic of the rows t0 .. t0 + nb - 1 weighted
+  by ``g[j K + k]``, a block's weights (a step of weight 0 is skipped: its row may be
+  missing).
 
 A model's emissions (`FusedEmission`: an observation, a policy, several streams) all run
 in one pass: the step's log emission is the sum of theirs, a weighted emission (a policy)
@@ -129,34 +131,37 @@ def _reader_source(layout: Layout) -> str:
     lines += ["            if t < L - 1:", "                for k in range(K):",
               "                    lz[base + k] += dterm[k]", ""]
 
-    def sums(e: int, indent: str, g: str) -> list[str]:  # emission e's sums of weight g
-        out = [f"{indent}la[{3 + e}, k] += {g}"]
-        if layout.n_stats[e]:
-            out.append(f"{indent}_stats{e}(x{e}, t, s{e}, k, {g}, ls{e})")
-        return out
-
-    lines += ["def take(src, t, base, g, ig, lz, la, ls):",
-              f"    {names}, w, dense, dterm, L = src", "    K = g.shape[0]"]
-    lines += ["    wt = w[t]"] if weighted else []
+    # take, once per block: the occupancies and E_q[log e] from the posteriors, then per
+    # emission its weights (the posteriors themselves when it explains every step and is
+    # unweighted; else times w_t, and 0 where it is not observed, in `work`), their sum
+    # and its statistics; every sum over the block's steps is a local, added once
+    lines += ["def take(src, t0, nb, post, lz, work, la, ls):",
+              f"    {names}, w, dense, dterm, L = src", "    K = c0.shape[2]",
+              "    for k in range(K):", "        occ = 0.0", "        elog = 0.0",
+              "        for j in range(nb):", "            p = post[j * K + k]",
+              "            occ += p", "            elog += p * max(lz[j * K + k], LOG_FLOOR)",
+              "        la[1, k] += occ", "        la[2, k] += elog",
+              "    if t0 == 0:", "        for k in range(K):", "            la[0, k] += post[k]"]
     for e, (n, off) in enumerate(zip(layout.n_stats, layout.offsets, strict=True)):
-        if n:  # emission 0 writes rows from 0: the accumulator itself, no view
-            lines.append(f"    ls{e} = ls" if off == 0 else f"    ls{e} = ls[{off}:{off + n}]")
-    lines += ["    if dense:", "        for k in range(K):", "            gk = g[k] * ig",
-              "            la[1, k] += gk",
-              "            la[2, k] += gk * max(lz[base + k], LOG_FLOOR)"]
-    for e in range(E):
+        scaled = "post[j * K + k] * w[t0 + j]" if layout.weighted[e] else "post[j * K + k]"
+
+        def fill(pad: str, e=e, scaled=scaled) -> list[str]:
+            return [f"{pad}for j in range(nb):", f"{pad}    seen = dense or o{e}[t0 + j]",
+                    f"{pad}    for k in range(K):",
+                    f"{pad}        work[j * K + k] = {scaled} if seen else 0.0",
+                    f"{pad}g = work"]
+
         if layout.weighted[e]:
-            lines.append(f"            gw{e} = gk * wt")
-        lines += sums(e, "            ", f"gw{e}" if layout.weighted[e] else "gk")
-    lines += ["    else:", "        for k in range(K):", "            gk = g[k] * ig",
-              "            la[1, k] += gk",
-              "            la[2, k] += gk * max(lz[base + k], LOG_FLOOR)"]
-    for e in range(E):
-        lines += [f"        if o{e}[t]:", "            for k in range(K):",
-                  "                gk = g[k] * ig" + (" * wt" if layout.weighted[e] else "")]
-        lines += sums(e, "                ", "gk")
-    lines += ["    if t == 0:", "        for k in range(K):", "            la[0, k] += g[k] * ig",
-              ""]
+            lines += fill("    ")
+        else:
+            lines += ["    if dense:", "        g = post", "    else:", *fill("        ")]
+        lines += ["    for k in range(K):", "        occ = 0.0", "        for j in range(nb):",
+                  "            occ += g[j * K + k]", f"        la[{3 + e}, k] += occ"]
+        if n:  # emission 0 writes rows from 0: the accumulator itself, no view
+            lines += [f"    ls{e} = ls" if off == 0 else f"    ls{e} = ls[{off}:{off + n}]",
+                      "    for k in range(K):",
+                      f"        _stats{e}(x{e}, t0, nb, s{e}, k, g, K, ls{e})"]
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -288,8 +293,9 @@ class FusedEmission:
     coef : (D, width, K) float
         Per-state coefficients of `logpdf`; D must be what `logpdf` reads.
     stats : numba dispatcher, optional
-        ``stats(xs, t, stat_coef, k, g, out)`` adding g h_m(xs[t]) to out[m, :, k] (out
-        is (n_stats, width, K)); required with n_stats > 0.
+        ``stats(xs, t0, nb, stat_coef, k, g, K, out)`` adding ``sum_j g[j K + k]
+        h_m(xs[t0 + j])`` (j < nb, steps of weight 0 skipped) to out[m, :, k] (out is
+        (n_stats, width, K)); required with n_stats > 0.
     stat_coef : (Ds, width, K) float, optional
         Per-state coefficients of `stats`; Ds must be what `stats` reads.
     n_stats : int

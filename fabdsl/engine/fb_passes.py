@@ -12,8 +12,10 @@ object's address in the code, which it cannot cache.)
 
 Per sequence: src the reader's, L its length, row its index row (matrix m of step t is
 row[t]; unused when M = 1). Scratch: z, lz (BLOCK K: exp(log e - shift) and log e), bits,
-shift (BLOCK), vec (6, K). Short-range accumulators, flushed every FLUSH steps: lo
-(M, K, K) the pairs, la and ls the reader's. outer holds sum_t alpha[t-1, k'] b[t, k] / Z_t
+shift (BLOCK), vec (6, K), pw (2, BLOCK K: the block's posteriors, pw[0][j K + k] of step
+t0 + j, which the reader's `take` reduces once per block, and pw[1] its working space).
+Short-range accumulators, flushed every FLUSH steps: lo (M, K, K) the pairs, la and ls the
+reader's. outer holds sum_t alpha[t-1, k'] b[t, k] / Z_t
 per matrix; the caller multiplies by A (one multiply per pair and step saved). `keep`:
 posteriors are written to store[t] (then store is the output q of the sequence).
 """
@@ -76,6 +78,9 @@ _JIT = {
 prange = range
 _thread_id = None
 source = emit = take = None
+# A reader with nothing to reduce sets this False: the passes then keep no block of
+# posteriors for it (a global, so numba compiles the stores out)
+TAKES = True
 
 
 def _exp_inplace(z, bits, n):
@@ -236,7 +241,7 @@ def _backward_second(m, L, src, A, row, store, carry, z, lz, bits, shift, vec):
 
 
 def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
-                    stot, z, lz, bits, shift, vec, lo, la, ls):
+                    stot, z, lz, bits, shift, vec, lo, la, ls, pw):
     """Forward over steps [m, L) from carry[0] = alpha_{m-1}, with their posteriors.
 
     beta_t is store[t] (from _backward_second). With pred = alpha_{t-1} A and
@@ -251,6 +256,7 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
     ap = vec[3]
     an = vec[4]
     g = vec[5]
+    post = pw[0]
     for k in range(K):
         ap[k] = carry[0, k]
     total = 0.0
@@ -280,10 +286,9 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
                 g[k] = pred[k] * w[k]
                 norm += g[k]
             ig = 1.0 / max(norm, TINY)
-            # the posterior is g * ig; the reader's reduction of it is written out in the
-            # pass (inlined): as a jitted helper called per step it was not inlined, and
-            # this pass took twice as long
-            take(src, t, j * K, g, ig, lz, la, ls)
+            if TAKES:
+                for k in range(K):
+                    post[j * K + k] = g[k] * ig
             if keep:
                 for k in range(K):
                     store[t, k] = g[k] * ig
@@ -299,6 +304,8 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
             if since == FLUSH:
                 _flush_all(lo, outer, la, ltot, ls, stot)
                 since = 0
+        if TAKES:
+            take(src, t0, nb, post, lz, pw[1], la, ls)
     _flush_all(lo, outer, la, ltot, ls, stot)
     c = 0.0
     for k in range(K):
@@ -308,7 +315,7 @@ def _forward_second(m, L, src, AT, row, keep, store, carry, pairs, outer, ltot,
 
 
 def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot,
-                    z, lz, bits, shift, vec, lo, la, ls, held, since):
+                    z, lz, bits, shift, vec, lo, la, ls, pw, held, since):
     """Backward over steps m - 1 .. 0 from carry[1] = beta_{m-1}, with their posteriors.
 
     alpha_t is store[t] (from _forward_first). gamma_t = alpha_t * beta_t normalised; for
@@ -330,6 +337,7 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
     beta = vec[2]
     bp = vec[4]
     g = vec[5]
+    post = pw[0]
     for k in range(K):
         beta[k] = carry[1, k]
     end = m
@@ -368,7 +376,9 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
                     beta[i] = bp[i]
                 if not (LOW <= total <= HIGH):
                     _rescale(beta, total, 0.0, 0.0)
-            take(src, t, j * K, g, ig, lz, la, ls)
+            if TAKES:
+                for k in range(K):
+                    post[j * K + k] = g[k] * ig
             if keep:
                 for k in range(K):
                     store[t, k] = g[k] * ig
@@ -376,16 +386,19 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
             if since == FLUSH:
                 _flush_all(lo, outer, la, ltot, ls, stot)
                 since = 0
+        if TAKES:
+            take(src, t0, nb, post, lz, pw[1], la, ls)
         end = t0
     return since
 
 
 def _scratch(K, M, ltot, stot):
     """One thread's working arrays: exponentials and log emissions of a block (z, lz,
-    bits, shift), vectors, and the short-range pair and reader accumulators."""
+    bits, shift), vectors, the short-range pair and reader accumulators, and a block's
+    posteriors with the reader's working space (pw)."""
     return (np.empty(BLOCK * K), np.empty(BLOCK * K), np.empty(BLOCK * K, dtype=np.int64),
             np.empty(BLOCK), np.empty((6, K)), np.zeros((M, K, K)),
-            np.zeros(ltot.shape[1:]), np.zeros(stot.shape[1:]))
+            np.zeros(ltot.shape[1:]), np.zeros(stot.shape[1:]), np.empty((2, BLOCK * K)))
 
 
 def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
@@ -402,7 +415,7 @@ def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
     """
     K = A.shape[1]
     M = A.shape[0]
-    z, lz, bits, shift, vec, lo, la, ls = _scratch(K, M, ltot, stot)
+    z, lz, bits, shift, vec, lo, la, ls, pw = _scratch(K, M, ltot, stot)
     carry = np.empty((2, K))
     outer_c, ltot_c, stot_c = outer[c], ltot[c], stot[c]
     since = 0
@@ -419,7 +432,7 @@ def _chunk(c, slot, starts, data, p0, A, AT, index, lengths, pairs, keep,
         for k in range(K):
             carry[1, k] = 1.0  # _backward_second over no steps
         since = _backward_first(L, src, A, row, keep, store, carry, pairs, outer_c,
-                                ltot_c, stot_c, z, lz, bits, shift, vec, lo, la, ls, True,
+                                ltot_c, stot_c, z, lz, bits, shift, vec, lo, la, ls, pw, True,
                                 since)
     _flush_all(lo, outer_c, la, ltot_c, ls, stot_c)
 
@@ -436,7 +449,7 @@ def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
     K = A.shape[1]
     M = A.shape[0]
     L = lengths[i]
-    z, lz, bits, shift, vec, lo, la, ls = _scratch(K, M, ltot, stot)
+    z, lz, bits, shift, vec, lo, la, ls, pw = _scratch(K, M, ltot, stot)
     src = source(data, i, L)
     row = index[i] if M > 1 else index[0]
     if phase == 0 and role == 0:
@@ -447,10 +460,10 @@ def _split_role(role, phase, m, i, data, p0, A, AT, index, lengths, pairs,
     elif role == 0:
         part[1] = _forward_second(m, L, src, AT, row, keep, store, carry, pairs,
                                   outer[0], ltot[0], stot[0], z, lz, bits, shift, vec, lo,
-                                  la, ls)
+                                  la, ls, pw)
     else:
         _backward_first(m, src, A, row, keep, store, carry, pairs, outer[1],
-                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls, False, 0)
+                        ltot[1], stot[1], z, lz, bits, shift, vec, lo, la, ls, pw, False, 0)
         _flush_all(lo, outer[1], la, ltot[1], ls, stot[1])
 
 
