@@ -504,14 +504,19 @@ BLOCK_LENGTHS = {"chunks": (700, 0, 1, 257, 256, 513), "split": (1300,)}
 @pytest.mark.parametrize("mode", ["serial", "threads"])
 @pytest.mark.parametrize("layout", ["chunks", "split"])
 def test_blocks_of_posteriors(mode, layout, monkeypatch):
-    """Lengths across the block and flush boundaries, missing rows, a weighted emission
-    after one with statistics: each sum of the reader's blocks against the numpy path."""
+    """Lengths across the block and flush boundaries, missing rows, the POMDP's layout (an
+    observation, then a weighted policy with statistics) and a single emission: each sum
+    of the reader's blocks against the numpy path. (The emissions and layouts of the
+    tests above, whose kernels are compiled once per session: the POMDP's on the calling
+    thread only, where a split sequence runs the threaded mode's arithmetic in turn.)"""
     if mode == "threads":
         monkeypatch.setattr(fb_driver, "PARALLEL_MIN_WORK", 0)
         monkeypatch.setattr(fb_driver, "ADAPT", False)
-    _check_several(["normal (gaussian_hmm.py)", "poisson (user family)"], [False, True], True,
-                   16, BLOCK_LENGTHS[layout])
-    fam, got, ref = run_both("categorical", seed=17, lengths=BLOCK_LENGTHS[layout])
+    else:
+        _check_several(["normal fixed", "normal (gaussian_hmm.py)"], [False, True], True, 16,
+                       BLOCK_LENGTHS[layout])
+    fam, got, ref = run_both("normal (gaussian_hmm.py)", seed=17, M=2, tilt=True,
+                             lengths=BLOCK_LENGTHS[layout])
     check_all(fam, got, ref)
 
 
