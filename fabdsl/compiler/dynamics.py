@@ -214,7 +214,7 @@ class TabularTransition(SteppedTransition):
         onehot = self.prev_actions[:, t0:t1, None] == np.arange(self.n_actions)
         stats += np.einsum("nla,nlij->aij", onehot, xi)
 
-    def mstep(self, stats, values) -> dict:
+    def mstep(self, stats, values, previous=None) -> dict:
         return {"probs": _normalise_rows(stats)}
 
     def expected_loglik(self, stats, params) -> float:
@@ -420,7 +420,7 @@ class NearestRankTransition(SteppedTransition):
         stats += np.bincount(ranks[index[:, t0:t1]].ravel(), weights=xi.ravel(),
                              minlength=len(stats))
 
-    def mstep(self, stats, values):
+    def mstep(self, stats, values, previous=None):
         return {"probs": _normalise_rows(stats)}
 
     def expected_loglik(self, stats, params):

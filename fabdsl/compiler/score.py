@@ -54,7 +54,6 @@ class LogScoreTransition(InputDrivenTransition):
         self._grads = lambdify(args, [sp.diff(score, c) for c in self.coefs])
         self.P = len(self.coefs)
         self.cols = None
-        self._warm = None
         if data is not None:
             self._bind(data)
 
@@ -108,16 +107,19 @@ class LogScoreTransition(InputDrivenTransition):
         return np.exp(self._all(params, values, rows.reshape(-1))).reshape(n, t1 - t0, K, K)
 
     # ---- the M-step ----------------------------------------------------------------------
-    def mstep(self, stats, values) -> dict:
-        """L-BFGS on sum_tij c_tij log p_tij in theta, with the sympy gradient."""
+    def mstep(self, stats, values, previous=None) -> dict:
+        """L-BFGS on sum_tij c_tij log p_tij in theta, with the sympy gradient, from the
+        path's previous coefficients (0 at a start)."""
         c = stats[self.valid]
         cols = [col[self.valid] for col in self.cols]
         M, K = len(c), len(values)
         total = float(c.sum())
         values = np.asarray(values, dtype=float)
+        start = np.zeros(self.P)
+        if previous is not None and np.shape(previous.get("coef")) == (self.P,):
+            start = np.array(previous["coef"], dtype=float)
         if total <= 0:
-            coef = np.zeros(self.P) if self._warm is None else self._warm
-            return {"coef": coef, "values": values}
+            return {"coef": start, "values": values}
         n_i = c.sum(axis=2)  # (M, K) departures from each state at each step
         args_base = [values[None, :, None], values[None, None, :],
                      *(col[:, None, None] for col in cols)]
@@ -137,12 +139,10 @@ class LogScoreTransition(InputDrivenTransition):
                 out[a] = -(np.sum(c * dg) - np.sum(n_i * expected)) / total
             return f, np.nan_to_num(out)
 
-        start = np.zeros(self.P) if self._warm is None else self._warm
         from scipy.optimize import minimize  # 0.3 s to import: only where it is used
 
         res = minimize(objective, start, jac=True, method="L-BFGS-B",
                        options={"maxiter": 1000, "ftol": 1e-15, "gtol": 1e-10})
-        self._warm = res.x.copy()
         return {"coef": res.x, "values": values}
 
     def expected_loglik(self, stats, params) -> float:

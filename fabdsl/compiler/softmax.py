@@ -45,7 +45,6 @@ class SoftmaxTransition(InputDrivenTransition):
         self._fns = [lambdify(self._symbols, f) for f in spec.features]
         self.P = 1 + len(spec.features)
         self.Z = None
-        self._warm = None  # the last M-step's coefficients, Newton's next start
         if data is not None:
             self._bind(data)
 
@@ -94,20 +93,21 @@ class SoftmaxTransition(InputDrivenTransition):
         return np.exp(self._log_matrices(params["coef"], Z)).reshape(n, t1 - t0, K, K)
 
     # ---- the M-step ------------------------------------------------------------------------
-    def mstep(self, stats, values) -> dict:
+    def mstep(self, stats, values, previous=None) -> dict:
         """Per from-state the weighted multinomial-logit MLE.
 
-        Newton starts from the last M-step's solution when it has as many states (the
-        engine's M-step takes no previous parameters; the optimum of a concave objective
-        does not depend on the start, only the number of steps to it), else from 0."""
+        Newton starts from the path's previous coefficients when they are for these K
+        states, else from 0: the optimum of a concave objective does not depend on the
+        start, only the number of steps to it."""
         K = stats.shape[1]
         c = stats[self.valid]  # (M', K, K) expected pair counts of the real transitions
         Z = self.Z[self.valid]
-        warm = self._warm if self._warm is not None and self._warm.shape[0] == K else None
+        warm = None if previous is None else previous.get("coef")
+        if warm is not None and warm.shape != (K, K, self.P):
+            warm = None
         coef = np.zeros((K, K, self.P))
         for i in range(K):
             coef[i] = self.fit_row(c[:, i, :], Z, i, None if warm is None else warm[i])
-        self._warm = coef
         return {"coef": coef}
 
     def fit_row(self, counts: np.ndarray, Z: np.ndarray, i: int,

@@ -224,7 +224,8 @@ class Engine:
             transition = previous["transition"] if previous is not None else \
                 self.p.transition.init_params(len(states), values)
         else:
-            transition = self.p.transition.mstep(trans_stats, values)
+            transition = self.p.transition.mstep(
+                trans_stats, values, previous["transition"] if previous is not None else None)
         prev_init = previous["initial"] if previous is not None else \
             self.p.initial.init_params(len(states), states)
         initial = self.p.initial.mstep(q.first, prev_init)

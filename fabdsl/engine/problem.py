@@ -174,7 +174,13 @@ class Transition(Protocol):
     def accumulate_counts(self, stats: np.ndarray, counts: np.ndarray) -> None:
         """Add the (M, K, K) expected counts by matrix of a compiled pass on `indexed`."""
 
-    def mstep(self, stats: np.ndarray, values: np.ndarray) -> dict: ...
+    def mstep(self, stats: np.ndarray, values: np.ndarray,
+              previous: dict | None = None) -> dict:
+        """The parameters maximising the expected counts' log-likelihood. `previous` is the
+        path's parameters before this M-step (None at a start): a numerical M-step starts
+        from them, never from state kept between calls, so that a path's result depends on
+        that path alone (restarts and move candidates give the same bits in any order, on
+        any process)."""
 
     def expected_loglik(self, stats: np.ndarray, params: dict) -> float: ...
 
