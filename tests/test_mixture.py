@@ -381,3 +381,23 @@ def test_a_part_reuses_w_q_and_the_reward_to_go_only_for_the_same_arrays():
     expected = reward_to_go(p.step_rewards(p.values[other], q2), p.mask, p.discount)
     assert not np.array_equal(expected, part.reward_to_go(q2, states))
     np.testing.assert_array_equal(part.reward_to_go(q2, other), expected)
+
+
+def _mixture_observation_model():
+    model = fd.Model("mixture-observation", states=2)
+    o = model.observation(fd.Real())
+    component = fd.Normal(loc=fd.free(), scale=fd.free(fd.positive))
+    model.observe(o, fd.Mixture(component, max_components=2))
+    return model
+
+
+@pytest.mark.parametrize("criterion", ["fic", "ml"])
+def test_a_mixture_observation_with_every_observation_missing_fits(criterion):
+    """Found by tests/test_fuzz_models.py: with no observed row the M-step's component
+    weights were reshaped to (-1, 0), which numpy cannot infer (ValueError). Nothing is
+    observed, so the log-likelihood is log 1 = 0."""
+    data = {"observations": np.full((2, 3), np.nan)}
+    result = fd.fit(_mixture_observation_model(), data, criterion=criterion, restarts=1,
+                    max_iter=5)
+    assert result.train_log_likelihood == pytest.approx(0.0, abs=1e-12)
+    assert result.log_likelihood(data) == pytest.approx(0.0, abs=1e-12)

@@ -490,10 +490,12 @@ class MixtureEmission(ObservedRows, Emission):
             return value
         r = self._inner(values, source)
         live = _live(source)
+        # the shape spelled out: a part with no observed row (N = 0) cannot infer a -1
+        shape = (r.shape[0] * r.shape[1], len(self.x))
         if live.all():
-            value = (r * w.T[None]).reshape(-1, len(self.x))
+            value = (r * w.T[None]).reshape(shape)
         else:
-            value = r.reshape(-1, len(self.x))[live] * w.T[np.flatnonzero(live) % r.shape[1]]
+            value = r.reshape(shape)[live] * w.T[np.flatnonzero(live) % r.shape[1]]
         self._component_weights = (weights, source, value)
         return value
 
