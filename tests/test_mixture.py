@@ -401,3 +401,20 @@ def test_a_mixture_observation_with_every_observation_missing_fits(criterion):
                     max_iter=5)
     assert result.train_log_likelihood == pytest.approx(0.0, abs=1e-12)
     assert result.log_likelihood(data) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_component_below_one_step_is_penalised_zero_not_a_negative_amount():
+    """(D_c / 2) log W_kj is taken as 0 where W_kj < 1, as the engine's log_count does for
+    every other block: with every observation missing the lone component's W is 0 and its
+    penalty was (2 / 2) log 1e-300 = -690.8, so FIC came out 690.8 above the
+    log-likelihood (found by tests/test_fuzz_models.py)."""
+    compiled = compile_model(_mixture_observation_model())
+    data = {"observations": np.full((2, 3), np.nan)}
+    emission = Engine(compiled.bind(dataset_from_arrays(compiled, data)),
+                      FitOptions(criterion="fic")).p.emissions[0]
+    params = {"active": np.array([[1.0, 1.0], [1.0, 0.0]]),
+              "occupancy": np.array([[0.5, 3.0], [0.0, 7.0]])}
+    D = 2  # a Normal component: loc and scale
+    assert emission.inner_penalty(params) == pytest.approx(D / 2 * np.log(3.0), rel=1e-12)
+    result = fd.fit(compiled, data, criterion="fic", restarts=1, max_iter=5)
+    assert result.wfic <= result.train_log_likelihood + 1e-12

@@ -19,7 +19,7 @@ import itertools
 import numpy as np
 import sympy as sp
 
-from ..engine.criterion import support_floor
+from ..engine.criterion import log_count, support_floor
 from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
@@ -297,8 +297,10 @@ class MixtureEmission(ObservedRows, Emission):
         zeros in the inactive ones would."""
         with np.errstate(divide="ignore"):
             extra = np.log(params["weights"])
-        if penalise:
-            extra = extra - 0.5 * self.D / np.maximum(params["occupancy"], 1e-300)
+        if penalise:  # the FAB slope D_c / (2 W_kj); 0 below one step, where log_count is flat
+            occ = np.asarray(params["occupancy"], dtype=float)
+            extra = extra - np.divide(0.5 * self.D, occ, out=np.zeros_like(occ),
+                                      where=occ >= 1.0)
         finite = rec.finite and bool(np.isfinite(extra[active]).all())
         J, K, N = rec.logs.shape
         r = np.zeros((J, K, N))
@@ -368,9 +370,11 @@ class MixtureEmission(ObservedRows, Emission):
         return self._scatter(terms - post.neg_entropy)
 
     def inner_penalty(self, params) -> float:
+        # log W_kj, 0 below one step (engine/criterion.py's log_count): a component that
+        # explains less than a step is not penalised by a negative amount, which would
+        # raise the criterion above the log-likelihood
         active = params["active"] > 0
-        occ = np.maximum(params["occupancy"], 1e-300)
-        return float(0.5 * self.D * np.sum(np.log(occ)[active]))
+        return float(0.5 * self.D * np.sum(log_count(params["occupancy"])[active]))
 
     # ---- M-step: sums over the rows, then the solve -------------------------------------------
     def mstep(self, weights, values, previous, penalise: bool = True,
