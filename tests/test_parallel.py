@@ -72,3 +72,40 @@ def test_cli_jobs_and_kernel(tmp_path):
     assert plain["n_states"] == one["n_states"]
     assert plain["wfic"] == pytest.approx(one["wfic"], rel=1e-9)
     assert one["options"]["jobs"] == 1 and two["options"]["jobs"] == 2
+
+
+def _input_driven_fit(transition: str, restarts: int, jobs: int):
+    model = fd.Model("input-driven", states=3)
+    o = model.observation(fd.Real())
+    u = model.input("u", fd.Real())
+    model.observe(o, fd.Normal(loc=fd.free(), scale=fd.free(fd.positive)))
+    if transition == "softmax":
+        model.transition(fd.Softmax(features=[u]))
+    else:
+        lam = fd.coef("lam")
+        model.transition(fd.LogScore(-lam * (fd.s_next - fd.s_prev) ** 2))
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.normal(0, 1, (4, 20)), rng.normal(4, 1, (4, 20))], axis=1)
+    data = {"observations": x, "u": rng.normal(size=x.shape)}
+    return fd.fit(model, data, criterion="fic", seed=0, max_iter=30, restarts=restarts,
+                  jobs=jobs)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the softmax and log-score transitions warm-start their M-step from the coefficients "
+    "of the last M-step run by the same bound model (an attribute _warm), since the "
+    "engine's transition M-step takes no previous parameters: serially a restart or a "
+    "move candidate starts from whatever ran before it, on a forked worker from the "
+    "parent's, so jobs=2 differs from jobs=1 in the last bits. The fix is the engine "
+    "passing the path's previous transition parameters to the transition's mstep "
+    "(fabps.py, init.py, problem.py): an engine change, left to the lead"))
+@pytest.mark.parametrize("transition, restarts", [("log_score", 1), ("log_score", 3),
+                                                   ("softmax", 1)])
+def test_jobs_give_the_serial_result_with_an_input_driven_transition(transition, restarts):
+    """Found by tests/test_fuzz_models.py's hunt: `docs/cli.md` promises the serial
+    result bit for bit whatever --jobs."""
+    serial = _input_driven_fit(transition, restarts, jobs=1)
+    parallel = _input_driven_fit(transition, restarts, jobs=2)
+    same_fit(serial, parallel)
+    np.testing.assert_array_equal(serial.params["transition"]["coef"],
+                                  parallel.params["transition"]["coef"])
