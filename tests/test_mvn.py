@@ -97,3 +97,26 @@ def test_a_scalar_space_and_a_bad_covariance_are_named():
            "transition": {"probs": [[1.0]]}, "initial": {"probs": [1.0]}}
     with pytest.raises(fd.FabdslError, match="symmetric positive-definite 2 x 2"):
         fd.simulate(c, bad, n=1, T=2)
+
+
+def test_a_constant_column_still_gives_a_positive_definite_covariance():
+    """Found by tests/test_fuzz_models.py: on identical rows the data's spread is rounding
+    noise (~1e-17), the eigenvalue floor from it ~1e-40, below the rounding of the
+    rebuilt covariance, and Cholesky raised LinAlgError inside the fit. Every eigenvalue
+    is now also at least 1e-10 of the largest."""
+    from fabdsl.compiler.mvn import _floored
+
+    model = fd.Model("mvn-constant", states=2)
+    o = model.observation(fd.Real(dim=2))
+    model.observe(o, fd.MultivariateNormal())
+    x = np.tile([1.200338, 0.177259], (4, 2, 1))
+    for criterion in ("ml", "fic"):
+        result = fd.fit(model, {"observations": x}, criterion=criterion, restarts=1,
+                        max_iter=5)
+        assert np.isfinite(result.train_log_likelihood)
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 2, 2)) * 1e-9
+    cov = _floored(np.einsum("kij,klj->kil", a, a) + np.diag([1.0, 0.0]), 1e-40)
+    vals = np.linalg.eigvalsh(cov)
+    assert np.all(vals >= 0.99e-10 * vals[:, -1:])
+    np.linalg.cholesky(cov)  # positive definite

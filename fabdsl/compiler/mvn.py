@@ -115,6 +115,13 @@ class MultivariateNormalEmission(VectorEmission):
 
 def _floored(cov: np.ndarray, floor: float) -> np.ndarray:
     """Covariances with every eigenvalue at least `floor`: a state fitted to a few
-    points, or to collinear ones, stays positive definite."""
+    points, or to collinear ones, stays positive definite.
+
+    The floor is also at least 1e-10 of each matrix's largest eigenvalue: on a constant
+    column the data's spread is rounding noise (1e-17 for values near 1), so the floor
+    from it (its 1e-3, squared: 1e-40) lies below the rounding of the rebuilt matrix,
+    which Cholesky then found not positive definite."""
     vals, vecs = np.linalg.eigh(cov)
-    return np.einsum("kij,kj,klj->kil", vecs, np.maximum(vals, floor), vecs)
+    relative = 1e-10 * np.max(vals, axis=-1, keepdims=True)
+    return np.einsum("kij,kj,klj->kil", vecs, np.maximum(vals, np.maximum(relative, floor)),
+                     vecs)
