@@ -96,6 +96,36 @@ def test_categorical_on_logits_matches_a_softmax():
         np.testing.assert_allclose(got[:, k], want, rtol=1e-10)
 
 
+def test_categorical_on_logits_is_finite_and_exact_at_large_logits():
+    """Logits beyond ~709 overflowed exp in log sum_j exp(eta_j): the log-density came out
+    -inf or NaN where it is finite. A separable data set drives the coefficients there (a
+    fit of tests/test_fuzz_models.py reached 747 u - 444 and was refused as non-finite)."""
+    fam = compile_model(logits_model()).observation
+    rng = np.random.default_rng(3)
+    N = 40
+    x = rng.integers(0, 3, N).astype(float)
+    u, v = rng.normal(size=(2, N))
+    theta = 400.0 * rng.normal(size=(2, 5))
+    params = {n: theta[:, i : i + 1] for i, n in enumerate(["a0", "a1", "c0", "c1", "c2"])}
+    got = fam.log_density(np.c_[x, u, v], np.array([1.0, 2.0]), params)
+    for k in range(2):
+        a0, a1, c0, c1, c2 = theta[k]
+        eta = np.stack([np.zeros(N), a0 + a1 * u, c0 + c1 * u + c2 * v], axis=1)
+        want = log_softmax(eta, axis=1)[np.arange(N), x.astype(int)]
+        assert np.all(np.isfinite(want))
+        np.testing.assert_allclose(got[:, k], want, rtol=1e-10, atol=1e-12)
+    # a sigmoid's log(1 + e^-z) the same way: finite far beyond |z| = 709
+    fam = compile_model(bernoulli_model(2)).observation
+    x = np.array([0.0, 1.0, 0.0, 1.0])
+    u = np.array([-1.0, -1.0, 1.0, 1.0])
+    params = {"b0": np.array([[0.0], [5.0]]), "b1": np.array([[1000.0], [-2000.0]])}
+    got = fam.log_density(np.c_[x, u], np.array([1.0, 2.0]), params)
+    for k in range(2):
+        z = params["b0"][k, 0] + params["b1"][k, 0] * u
+        want = np.where(x == 1, -np.logaddexp(0, -z), -np.logaddexp(0, z))
+        np.testing.assert_allclose(got[:, k], want, rtol=1e-12)
+
+
 def test_poisson_with_a_log_link_on_a_vector_input_matches_scipy():
     fam = compile_model(poisson_model()).observation
     rng = np.random.default_rng(2)

@@ -93,8 +93,13 @@ class CompiledFamily:
             )
         if self._uses_inputs_or_coefficients:
             self.expr = _separate_logs(self.expr)
+        # what is evaluated (the log-density and the numerical M-step's gradient): the
+        # same expression with each log-sum-exp's largest term m factored out, m held as
+        # a symbol (`held_max`) so that a gradient treats it as a constant (its
+        # derivative cancels exactly); sympy's derivations keep `expr`
+        self.numeric_expr, self.held_max = _stable_log_sum_exp(self.expr)
         self._check_numeric(space)
-        self._logpdf = self.data_function(self.expr)
+        self._logpdf = self.data_function(self.numeric_expr.xreplace(self.held_max))
         self.count = sum(
             (p.constraint.free_size(1 if p.size is None else p.size) for p in self.free
              if not p.shared),
@@ -719,6 +724,41 @@ def _input_column(data, var, where: str) -> np.ndarray:
         raise DataError(f"{source}: {where} uses the input {key!r}, which these data do not "
                         f"hold (a key or table column {key!r})")
     return inputs[key]
+
+
+def _stable_log_sum_exp(expr: sp.Expr) -> tuple[sp.Expr, dict]:
+    """log(sum_j exp(e_j)) (a term 1 is exp(0)) as m + log(sum_j exp(e_j - m)) with
+    m = max_j e_j, and {m symbol: Max(e_j)}. exp of an exponent above ~709 overflows
+    float64, and the coefficients of a link can get there (a separable data set drives a
+    CategoricalLogits' logits to infinity); factored, the largest term is exp(0) and the
+    log stays finite and exact. The expression is the same function of the parameters for
+    any value of m, so its gradient at m held constant is the exact gradient (and far
+    smaller than one through Max's Heaviside steps)."""
+    held: dict = {}
+    def exponents(arg):
+        if not isinstance(arg, sp.Add) or len(arg.args) < 2:
+            return None
+        out = []
+        for term in arg.args:
+            if term == 1:
+                out.append(sp.Integer(0))
+            elif isinstance(term, sp.exp):
+                out.append(term.args[0])
+            else:
+                return None
+        return out
+
+    def rewrite(e):
+        eta = exponents(e.args[0])
+        if eta is None:
+            return e
+        m = sp.Dummy(f"max{len(held)}")
+        held[m] = sp.Max(*eta)
+        return m + sp.log(sp.Add(*(sp.exp(x - m) for x in eta), evaluate=False))
+
+    out = expr.replace(lambda e: isinstance(e, sp.log) and exponents(e.args[0]) is not None,
+                       rewrite)
+    return out, held
 
 
 def _separate_logs(expr: sp.Expr) -> sp.Expr:

@@ -182,7 +182,9 @@ class NumericalMStep:
     def __init__(self, fam, reason: str):
         self.fam = fam
         self.reason = reason
-        grads = [sp.diff(fam.expr, sym) for sym in fam.param_symbols]
+        # from the log-sum-exp-factored form, its maxima held constant (see family.py)
+        grads = [sp.diff(fam.numeric_expr, sym).xreplace(fam.held_max)
+                 for sym in fam.param_symbols]
         self._grad_fn = fam.data_function(grads)
 
     def _pack(self, params):

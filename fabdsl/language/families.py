@@ -289,8 +289,9 @@ class CategoricalLogits(Family):
         return space.n - 1
 
     def log_density(self, x, logits):
-        # log-sum-exp written with the largest term factored out cannot be expressed for
-        # symbolic logits; the plain form is exact and the M-step keeps logits moderate
+        # the plain form; the compiler evaluates its log-sum-exp with the largest logit
+        # factored out (compiler/family.py, _stable_log_sum_exp), as logits beyond 709
+        # overflow exp and a separable data set drives them there
         eta = [sp.Integer(0), *logits]
         chosen = sum(e * sp.Piecewise((1, sp.Eq(x, c)), (0, True)) for c, e in enumerate(eta))
         return chosen - sp.log(sum(sp.exp(e) for e in eta))
