@@ -11,7 +11,8 @@ docs/families.md, so it must compile, and then on random data in each family's s
 (ragged lengths, missing observations) every fit must either succeed with finite numbers
 or refuse with a `FabdslError`; the same seed must give the same result; FIC must not
 exceed the log-likelihood; decoding the training data must give the fit's log-likelihood;
-and a saved and reloaded result must decode to the same numbers.
+a saved and reloaded result must decode to the same numbers; and two jobs must give the
+serial fit bit for bit.
 
 Bounded like `tests/test_fuzz.py` (derandomized, few examples); for a longer random run::
 
@@ -486,3 +487,23 @@ def test_a_saved_and_reloaded_fit_decodes_to_the_same_numbers(case, tmp_path_fac
         assert sorted(second) == sorted(first)
         for key, value in first.items():
             np.testing.assert_allclose(second[key], value, rtol=1e-12, atol=0, err_msg=key)
+
+
+# the softmax and log-score transitions warm-start from the last M-step of the process, so
+# jobs=2 differs from the serial fit in the last bits: a strict xfail in test_parallel.py
+SERIAL_ONLY = ("softmax", "log_score")
+
+
+@fuzz_settings(4)
+@given(case=cases(), restarts=st.integers(1, 2))
+def test_two_jobs_give_the_serial_fit_bit_for_bit(case, restarts):
+    """restarts = 2 runs the restarts on two processes, restarts = 1 the move candidates."""
+    hypothesis.assume(case.spec.transition not in SERIAL_ONLY)
+    serial = _fit_or_refusal(case, "jobs=2")
+    if serial is None:
+        return
+    kw = {"criterion": case.criterion, "max_iter": 10, "seed": case.seed}
+    serial = fd.fit(compiled(case.spec), case.arrays, restarts=restarts, jobs=1, **kw)
+    parallel = fd.fit(compiled(case.spec), case.arrays, restarts=restarts, jobs=2, **kw)
+    assert json.dumps(serial.to_dict(reproducible=True)) == \
+        json.dumps(parallel.to_dict(reproducible=True))
