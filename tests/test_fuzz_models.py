@@ -322,7 +322,12 @@ def _stream_data(rng, family: str, size: int, n: int, T: int, constant: bool) ->
 @st.composite
 def datasets(draw, spec: Spec) -> dict:
     """Arrays for `spec` as `fd.load_data` takes them: n 1..4, T 1..15, sometimes ragged
-    lengths and missing observations (NaN), values in each family's support."""
+    lengths and missing observations (NaN, up to every one), values in each family's
+    support, sometimes a constant column.
+
+    Drawn directly rather than by `fd.simulate`: simulating needs a parameter set for each
+    family and transition, and would never give the degenerate data (a constant column,
+    nothing observed, separable classes) where most of the bugs this file found were."""
     n = draw(st.integers(1, 4))
     T = draw(st.integers(1, 15))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
