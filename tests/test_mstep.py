@@ -355,3 +355,26 @@ def test_statistics_equal_their_sums_written_out(kind, layout, families):
                 np.testing.assert_allclose(S, ref, rtol=1e-12, atol=1e-12)
             else:
                 assert S is None
+
+
+def test_a_numerical_mstep_on_one_data_point_stops_at_the_scale_floor():
+    """Found by tests/test_fuzz_models.py: a state holding one observation (weight ~1,
+    the others ~0) pulled a free Laplace's log-scale down without bound (|x - loc| = 0);
+    at exp(-371) the gradient overflowed and L-BFGS stepped to NaN, which the projection
+    onto the floor did not repair for loc, and the fit was refused as non-finite. The
+    search is now bounded below by the floor, 1e-3 of the column's spread."""
+    model = fd.Model("laplace-one-point", states=3)
+    o = model.observation(fd.Real())
+    u = model.input("u", fd.Real())
+    a = model.action(fd.Discrete(2))
+    model.observe(o, fd.Laplace(loc=fd.free(), scale=fd.free(fd.positive)))
+    model.act(a, fd.Categorical())
+    model.transition(fd.Softmax(features=[u, a]))
+    x = np.array([[-0.16089495, -0.42361689, -0.22829497]])
+    data = {"observations": x, "u": np.array([[-0.2239614, -0.01087788, 0.45401055]]),
+            "actions": np.array([[1, 0, 1]])}
+    result = fd.fit(model, data, criterion="ml", restarts=1, max_iter=10, seed=2247)
+    scales = [st["observation"]["scale"] for st in result.parameters()["states"]]
+    locs = [st["observation"]["loc"] for st in result.parameters()["states"]]
+    assert np.all(np.isfinite(locs)) and np.isfinite(result.wfic)
+    assert min(scales) == pytest.approx(1e-3 * np.std(x), rel=1e-9)

@@ -20,7 +20,7 @@ import operator
 import numpy as np
 import sympy as sp
 
-from ..language.constraints import simplex
+from ..language.constraints import positive, simplex
 from ..reductions import column_sums
 from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
@@ -239,20 +239,37 @@ class NumericalMStep:
             if not totals[k] > 0:
                 continue  # no data: keep the previous parameters
             row = {name: v[k : k + 1] for name, v in start.items()}
-            fitted = self._fit_state(reduce, k, totals[k], row)
+            fitted = self._fit_state(reduce, k, totals[k], row, floor)
             for name, v in fitted.items():
                 out[name][k] = v[0]
         return fam.project(out, floor)
 
-    def _fit_state(self, reduce, k, total, start):
+    def _fit_state(self, reduce, k, total, start, floor):
         def objective(u):
             return self._state_objective(reduce, k, total, u)
 
         from scipy.optimize import minimize  # 0.3 s to import: only where it is used
 
+        # a positive scalar parameter bounded below by its floor during the search, not
+        # only projected onto it after: a state on one data point drove a Laplace scale
+        # to exp(-371), where the gradient overflowed and L-BFGS stepped to NaN
         res = minimize(objective, self._pack(start), jac=True, method="L-BFGS-B",
+                       bounds=self._bounds(floor),
                        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10})
         return self._unpack(res.x)
+
+    def _bounds(self, floor) -> list[tuple]:
+        """L-BFGS-B's bounds on the unconstrained coordinates (`_pack`'s order): log of the
+        floor below a positive scalar parameter, none elsewhere."""
+        fam, out = self.fam, []
+        for p in fam.free:
+            cols = fam.width if p.size is None else p.size
+            if p.constraint is positive and p.size is None:
+                at = np.broadcast_to(np.asarray(floor, dtype=float), (cols,))
+                out += [(float(np.log(f)) if f > 0 else None, None) for f in at]
+            else:
+                out += [(None, None)] * (cols - 1 if p.constraint is simplex else cols)
+        return out
 
     def _state_objective(self, reduce, k, total, u):
         """-(1/total) sum_n w_nk log f(x_n) of state k at its unconstrained point u, and
