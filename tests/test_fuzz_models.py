@@ -494,16 +494,10 @@ def test_a_saved_and_reloaded_fit_decodes_to_the_same_numbers(case, tmp_path_fac
             np.testing.assert_allclose(second[key], value, rtol=1e-12, atol=0, err_msg=key)
 
 
-# the softmax and log-score transitions warm-start from the last M-step of the process, so
-# jobs=2 differs from the serial fit in the last bits: a strict xfail in test_parallel.py
-SERIAL_ONLY = ("softmax", "log_score")
-
-
 @fuzz_settings(4)
 @given(case=cases(), restarts=st.integers(1, 2))
 def test_two_jobs_give_the_serial_fit_bit_for_bit(case, restarts):
     """restarts = 2 runs the restarts on two processes, restarts = 1 the move candidates."""
-    hypothesis.assume(case.spec.transition not in SERIAL_ONLY)
     serial = _fit_or_refusal(case, "jobs=2")
     if serial is None:
         return

@@ -91,19 +91,13 @@ def _input_driven_fit(transition: str, restarts: int, jobs: int):
                   jobs=jobs)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the softmax and log-score transitions warm-start their M-step from the coefficients "
-    "of the last M-step run by the same bound model (an attribute _warm), since the "
-    "engine's transition M-step takes no previous parameters: serially a restart or a "
-    "move candidate starts from whatever ran before it, on a forked worker from the "
-    "parent's, so jobs=2 differs from jobs=1 in the last bits. The fix is the engine "
-    "passing the path's previous transition parameters to the transition's mstep "
-    "(fabps.py, init.py, problem.py): an engine change, left to the lead"))
 @pytest.mark.parametrize("transition, restarts", [("log_score", 1), ("log_score", 3),
                                                    ("softmax", 1)])
 def test_jobs_give_the_serial_result_with_an_input_driven_transition(transition, restarts):
     """Found by tests/test_fuzz_models.py's hunt: `docs/cli.md` promises the serial
-    result bit for bit whatever --jobs."""
+    result bit for bit whatever --jobs. The softmax and log-score M-steps started from the
+    last M-step the bound model had run (a restart or move candidate from whatever ran
+    before it); they now start from the path's own previous parameters."""
     serial = _input_driven_fit(transition, restarts, jobs=1)
     parallel = _input_driven_fit(transition, restarts, jobs=2)
     same_fit(serial, parallel)
