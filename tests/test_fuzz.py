@@ -19,14 +19,14 @@ import collections
 import io
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from fuzzing import fuzz_settings, tally_fixture  # noqa: E402
+from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import fabdsl as fd  # noqa: E402
@@ -39,28 +39,8 @@ MODELS = {"paper_synthetic": ROOT / "models" / "paper_synthetic.py",
 TRUTHS = {"paper_synthetic": ROOT / "examples" / "paper_synthetic.truth.json",
           "gaussian_hmm": ROOT / "examples" / "gaussian_hmm.truth.json"}
 
-LONG = os.environ.get("FABDSL_FUZZ") == "long"
-SCALE = 10 if LONG else 1
-
-
-def _examples(default: int) -> int:
-    return int(os.environ.get("FABDSL_FUZZ_EXAMPLES", default * SCALE))
-
-
-def fuzz_settings(default: int):
-    return settings(max_examples=_examples(default), deadline=None, derandomize=not LONG,
-                    database=None, suppress_health_check=list(HealthCheck))
-
-
 TALLY: collections.Counter = collections.Counter()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def tally():
-    yield TALLY
-    path = os.environ.get("FABDSL_FUZZ_TALLY")
-    if path:
-        Path(path).write_text(json.dumps(dict(TALLY), indent=1))
+tally = tally_fixture(TALLY)
 
 
 @pytest.fixture(scope="module")

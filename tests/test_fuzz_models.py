@@ -28,44 +28,22 @@ import collections
 import functools
 import json
 import math
-import os
 import pickle
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from fuzzing import fuzz_settings, tally_fixture  # noqa: E402
+from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import fabdsl as fd  # noqa: E402
 from fabdsl.errors import FabdslError  # noqa: E402
 
-LONG = os.environ.get("FABDSL_FUZZ") == "long"
-SCALE = 10 if LONG else 1
-
-
-def _examples(default: int) -> int:
-    return int(os.environ.get("FABDSL_FUZZ_EXAMPLES", default * SCALE))
-
-
-def fuzz_settings(default: int):
-    # the pattern of tests/test_fuzz.py (which the lead is editing, so copied, not imported)
-    return settings(max_examples=_examples(default), deadline=None, derandomize=not LONG,
-                    database=None, suppress_health_check=list(HealthCheck))
-
-
 TALLY: collections.Counter = collections.Counter()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def tally():
-    yield TALLY
-    path = os.environ.get("FABDSL_FUZZ_TALLY")
-    if path:
-        Path(path).write_text(json.dumps(dict(sorted(TALLY.items())), indent=1))
+tally = tally_fixture(TALLY)
 
 
 # ---- random valid declarations ------------------------------------------------------------------
