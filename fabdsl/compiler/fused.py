@@ -246,14 +246,20 @@ def _print(printer: PythonCodePrinter, expr, what: str) -> str:
                               ) from None
 
 
+def _cse(exprs: list[sp.Expr]):
+    """(printer, cse temporaries, reduced expressions, the symbols they use) of `exprs`."""
+    printer = PythonCodePrinter({"strict": True, "fully_qualified_modules": True})
+    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
+    used = set().union(*(e.free_symbols for e in reduced),
+                       *(v.free_symbols for _, v in temps)) if exprs else set()
+    return printer, temps, reduced, used
+
+
 def _body(exprs: list[sp.Expr], coefs: list[sp.Symbol], targets: list[str], x: sp.Symbol,
           what: str) -> list[str]:
     """Loop body over one data entry w: load x and the coefficients, cse, then `targets`."""
-    printer = PythonCodePrinter({"strict": True, "fully_qualified_modules": True})
-    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
+    printer, temps, reduced, used = _cse(exprs)
     lines = [f"        {x.name} = xs[t, w]"]
-    used = set().union(*(e.free_symbols for e in reduced),
-                       *(v.free_symbols for _, v in temps)) if exprs else set()
     lines += [f"        {c.name} = cr[{j}, w, k]" for j, c in enumerate(coefs) if c in used]
     lines += [f"        {t.name} = {_print(printer, v, what)}" for t, v in temps]
     lines += [target.format(_print(printer, e, what))
@@ -279,10 +285,7 @@ def _block_body(exprs: list[sp.Expr], coefs: list[sp.Symbol], x: sp.Symbol,
                 what: str) -> list[str]:
     """The statistics' loop body over one data entry w: the coefficients loaded once, the
     sums over the block's steps in locals ``_a{m}``, then added to ``out``."""
-    printer = PythonCodePrinter({"strict": True, "fully_qualified_modules": True})
-    temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
-    used = set().union(*(e.free_symbols for e in reduced),
-                       *(v.free_symbols for _, v in temps)) if exprs else set()
+    printer, temps, reduced, used = _cse(exprs)
     lines = [f"        {c.name} = cr[{j}, w, k]" for j, c in enumerate(coefs) if c in used]
     lines += [f"        _a{m} = 0.0" for m in range(len(exprs))]
     lines += ["        for _j in range(nb):", "            _g = g[_j * K + k]",

@@ -15,9 +15,9 @@ row[t]; unused when M = 1). Scratch: z, lz (BLOCK K: exp(log e - shift) and log 
 shift (BLOCK), vec (6, K), pw (2, BLOCK K: the block's posteriors, pw[0][j K + k] of step
 t0 + j, which the reader's `take` reduces once per block, and pw[1] its working space).
 Short-range accumulators, flushed every FLUSH steps: lo (M, K, K) the pairs, la and ls the
-reader's. outer holds sum_t alpha[t-1, k'] b[t, k] / Z_t
-per matrix; the caller multiplies by A (one multiply per pair and step saved). `keep`:
-posteriors are written to store[t] (then store is the output q of the sequence).
+reader's. outer holds sum_t alpha[t-1, k'] b[t, k] / Z_t per matrix; the caller multiplies
+by A (one multiply per pair and step saved). `keep`: posteriors are written to store[t]
+(then store is the output q of the sequence).
 """
 
 import math
