@@ -145,16 +145,17 @@ def _reader_source(layout: Layout) -> str:
     for e, (n, off) in enumerate(zip(layout.n_stats, layout.offsets, strict=True)):
         scaled = "post[j * K + k] * w[t0 + j]" if layout.weighted[e] else "post[j * K + k]"
 
-        def fill(pad: str, e=e, scaled=scaled) -> list[str]:
-            return [f"{pad}for j in range(nb):", f"{pad}    seen = dense or o{e}[t0 + j]",
+        def fill(pad: str, seen: str, scaled=scaled) -> list[str]:
+            return [f"{pad}for j in range(nb):", f"{pad}    seen = {seen}",
                     f"{pad}    for k in range(K):",
                     f"{pad}        work[j * K + k] = {scaled} if seen else 0.0",
                     f"{pad}g = work"]
 
         if layout.weighted[e]:
-            lines += fill("    ")
+            lines += fill("    ", f"dense or o{e}[t0 + j]")
         else:
-            lines += ["    if dense:", "        g = post", "    else:", *fill("        ")]
+            lines += ["    if dense:", "        g = post", "    else:",
+                      *fill("        ", f"o{e}[t0 + j]")]
         lines += ["    for k in range(K):", "        occ = 0.0", "        for j in range(nb):",
                   "            occ += g[j * K + k]", f"        la[{3 + e}, k] += occ"]
         if n:  # emission 0 writes rows from 0: the accumulator itself, no view

@@ -57,6 +57,7 @@ _FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}}
 _JIT = {
     "_exp_inplace": {"fastmath": {"contract"}},
     "_neumaier": {},
+    "_scale": {},
     "_rescale": {},
     "_flush": {},
     "_flush_all": {},
@@ -118,13 +119,18 @@ def _neumaier(total, comp, v):
     return tmp, comp
 
 
-def _rescale(v, c, total, comp):
-    """v /= c (floored at TINY), log c added to the compensated sum (total, comp)."""
+def _scale(v, c):
+    """v /= c, c floored at TINY; returns the floored c."""
     c = max(c, TINY)
     inv = 1.0 / c
     for k in range(v.size):
         v[k] *= inv
-    return _neumaier(total, comp, math.log(c))
+    return c
+
+
+def _rescale(v, c, total, comp):
+    """`_scale`, and log c added to the compensated sum (total, comp): log Z's share."""
+    return _neumaier(total, comp, math.log(_scale(v, c)))
 
 
 def _flush(local, total):
@@ -234,7 +240,7 @@ def _backward_second(m, L, src, A, row, store, carry, z, lz, bits, shift, vec):
                 beta[i] = acc
                 total += acc
             if not (LOW <= total <= HIGH):
-                _rescale(beta, total, 0.0, 0.0)
+                _scale(beta, total)  # beta's scale is free: no log
         end = t0
     for k in range(K):
         carry[1, k] = beta[k]
@@ -375,7 +381,7 @@ def _backward_first(m, src, A, row, keep, store, carry, pairs, outer, ltot, stot
                 for i in range(K):
                     beta[i] = bp[i]
                 if not (LOW <= total <= HIGH):
-                    _rescale(beta, total, 0.0, 0.0)
+                    _scale(beta, total)  # beta's scale is free: no log
             if TAKES:
                 for k in range(K):
                     post[j * K + k] = g[k] * ig
