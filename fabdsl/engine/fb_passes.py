@@ -53,14 +53,21 @@ C8, C9, C10, C11, C12 = 1 / 40320, 1 / 362880, 1 / 3628800, 1 / 39916800, 1 / 47
 # assume finite values: -inf log-emissions (impossible states) must work. _neumaier must
 # keep strict semantics (reassociation would cancel its compensation); LLVM inlines it
 # with its own flags.
-_FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}}
+#
+# The passes and their helpers allocate nothing, so they are compiled without numba's
+# reference counting (_nrt False): otherwise every call increments and decrements the
+# count of each array it is passed or slices, an atomic operation each. That was most of
+# a short sequence's cost: one step of K = 3 took 560 ns, now 170 ns, and 400 x 30 steps
+# at K = 3 went from 55 to 40 ns a step (one thread; the same bits).
+_FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}, "_nrt": False}
+_BARE = {"_nrt": False}
 _JIT = {
-    "_exp_inplace": {"fastmath": {"contract"}},
-    "_neumaier": {},
-    "_scale": {},
-    "_rescale": {},
-    "_flush": {},
-    "_flush_all": {},
+    "_exp_inplace": {"fastmath": {"contract"}, "_nrt": False},
+    "_neumaier": _BARE,
+    "_scale": _BARE,
+    "_rescale": _BARE,
+    "_flush": _BARE,
+    "_flush_all": _BARE,
     "_emissions": _FAST,
     "_forward_first": _FAST,
     "_backward_second": _FAST,
