@@ -25,12 +25,14 @@ the same transposed: each loop reads along a row. Ties go to the lowest state.
 
 import numpy as np
 
-# numba options of each recursion: none (strict IEEE semantics, as numpy's max-product)
+# numba options of each recursion: strict IEEE semantics, as numpy's max-product. The
+# recursions allocate nothing, so they run without numba's reference counting, as the
+# forward-backward's passes do (see fb_passes)
 _JIT = {
-    "_forward": {},
-    "_backward": {},
-    "_trace_back": {},
-    "_trace_forward": {},
+    "_forward": {"_nrt": False},
+    "_backward": {"_nrt": False},
+    "_trace_back": {"_nrt": False},
+    "_trace_forward": {"_nrt": False},
     "_viterbi": {},
     "_split_forward": {},
     "_split_backward": {},
