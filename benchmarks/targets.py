@@ -137,11 +137,15 @@ def main() -> None:
     rows = []
 
     for n, T in ((400, 30), (1, 1_000_000)):
-        r = iteration_ratio(n, T, args.repeats)
+        # The short case takes 5 times the rounds (about 0.5 s): its fastest of 5 timed the
+        # kernel's mode probes (fb_driver.ModeChooser: its first dozen E-steps alternate
+        # threads and the calling thread), and a round costs about 20 ms of all three peers
+        rounds = args.repeats * (5 if n * T < 10**5 else 1)
+        r = iteration_ratio(n, T, rounds)
         engine = "fused E-step" if r["fused"] else "compiled kernel"
         rows.append((f"EM iteration <= 1/3 of hmmlearn scaling, {n} x {T}",
                      f"{r['fabdsl']:.4f} s vs {r['hmmlearn']:.4f} s ({engine}, fastest of "
-                     f"{args.repeats}): {r['ratio']:.3f} (medians: {r['median_ratio']:.3f})"
+                     f"{rounds}): {r['ratio']:.3f} (medians: {r['median_ratio']:.3f})"
                      + ("" if r["agree"] else "; log-likelihoods DISAGREE"),
                      r["ratio"] <= 1 / 3 and r["agree"]))
         if r["dynamax"] is None:
