@@ -318,3 +318,30 @@ def test_adaptive_mode_gives_the_same_bits(monkeypatch):
                 np.testing.assert_array_equal(a, b)
     modes = [{m for m in (True, False) if state[m]} for state in chooser._keys.values()]
     assert len(modes) == 2 and all(m == {True, False} for m in modes)  # both modes ran
+
+
+@pytest.mark.parametrize("template", ["fb_passes.py", "viterbi_passes.py"])
+def test_jit_options_as_this_numba_takes_them(template, monkeypatch):
+    """The passes run without numba's reference counting (its private `_nrt` option);
+    a numba without that option gets the templates with it removed, not a compile error.
+    The option is set in one line of each template, which `options_known` rewrites."""
+    from pathlib import Path
+
+    text = (Path(fb_driver.__file__).parent / template).read_text(encoding="utf-8")
+    assert text.count(fb_driver._NO_RC_LINE) == 1
+
+    def jit_options(source):
+        namespace = {}
+        exec(compile(source, template, "exec"), namespace)  # the template: plain Python
+        return namespace["_JIT"]
+
+    assert fb_driver._takes_nrt_option()  # numba >= 0.60 has it
+    assert fb_driver.options_known(text) == text
+    found = jit_options(text)
+    assert found["_forward" if template.startswith("viterbi") else "_forward_first"][
+        "_nrt"] is False
+    monkeypatch.setattr(fb_driver, "_takes_nrt_option", lambda: False)
+    plain = fb_driver.options_known(text)
+    assert plain != text
+    assert all("_nrt" not in options for options in jit_options(plain).values())
+    assert set(jit_options(plain)) == set(found)

@@ -227,7 +227,10 @@ def _stamp() -> str:
 
 @cache
 def _passes_text() -> str:
-    return (Path(__file__).parent / "viterbi_passes.py").read_text(encoding="utf-8")
+    from .fb_driver import options_known
+
+    return options_known((Path(__file__).parent / "viterbi_passes.py").read_text(
+        encoding="utf-8"))
 
 
 def _array_module() -> types.ModuleType:

@@ -161,7 +161,30 @@ def entries(reader: str, directory: Path | None, namespace: dict | None = None) 
 
 @cache
 def _passes_text() -> str:
-    return (Path(__file__).parent / "fb_passes.py").read_text(encoding="utf-8")
+    return options_known((Path(__file__).parent / "fb_passes.py").read_text(encoding="utf-8"))
+
+
+_NO_RC_LINE = '_NO_RC = {"_nrt": False}'
+
+
+@cache
+def _takes_nrt_option() -> bool:
+    """Whether this numba's jit takes ``_nrt`` (a private option, there since numba 0.4x)."""
+    try:
+        from numba.core.cpu import CPUTargetOptions
+    except ImportError:
+        return False
+    return hasattr(CPUTargetOptions, "_nrt")
+
+
+def options_known(template: str) -> str:
+    """A passes template (fb_passes, viterbi_passes) with its jit options as this numba
+    takes them: where it lacks ``_nrt``, the functions keep reference counting (slower on
+    short sequences, the same results) rather than fail to compile. The text is the
+    generated module's key, so the two versions are cached apart."""
+    if _takes_nrt_option():
+        return template
+    return template.replace(_NO_RC_LINE, "_NO_RC = {}  # this numba has no _nrt option")
 
 
 # --- running ------------------------------------------------------------------------------

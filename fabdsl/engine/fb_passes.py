@@ -55,19 +55,20 @@ C8, C9, C10, C11, C12 = 1 / 40320, 1 / 362880, 1 / 3628800, 1 / 39916800, 1 / 47
 # with its own flags.
 #
 # The passes and their helpers allocate nothing, so they are compiled without numba's
-# reference counting (_nrt False): otherwise every call increments and decrements the
-# count of each array it is passed or slices, an atomic operation each. That was most of
-# a short sequence's cost: one step of K = 3 took 560 ns, now 170 ns, and 400 x 30 steps
-# at K = 3 went from 55 to 40 ns a step (one thread; the same bits).
-_FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}, "_nrt": False}
-_BARE = {"_nrt": False}
+# reference counting (its private option _nrt False; fb_driver.options_known drops it
+# where a numba lacks it): otherwise every call increments and decrements the count of
+# each array it is passed or slices, an atomic operation each. That was most of a short
+# sequence's cost: one step of K = 3 took 560 ns, now 170 ns, and 400 x 30 steps at
+# K = 3 went from 55 to 40 ns a step (one thread; the same bits).
+_NO_RC = {"_nrt": False}
+_FAST = {"fastmath": {"contract", "reassoc", "nsz", "arcp"}, **_NO_RC}
 _JIT = {
-    "_exp_inplace": {"fastmath": {"contract"}, "_nrt": False},
-    "_neumaier": _BARE,
-    "_scale": _BARE,
-    "_rescale": _BARE,
-    "_flush": _BARE,
-    "_flush_all": _BARE,
+    "_exp_inplace": {"fastmath": {"contract"}, **_NO_RC},
+    "_neumaier": _NO_RC,
+    "_scale": _NO_RC,
+    "_rescale": _NO_RC,
+    "_flush": _NO_RC,
+    "_flush_all": _NO_RC,
     "_emissions": _FAST,
     "_forward_first": _FAST,
     "_backward_second": _FAST,

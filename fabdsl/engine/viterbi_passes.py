@@ -28,11 +28,12 @@ import numpy as np
 # numba options of each recursion: strict IEEE semantics, as numpy's max-product. The
 # recursions allocate nothing, so they run without numba's reference counting, as the
 # forward-backward's passes do (see fb_passes)
+_NO_RC = {"_nrt": False}
 _JIT = {
-    "_forward": {"_nrt": False},
-    "_backward": {"_nrt": False},
-    "_trace_back": {"_nrt": False},
-    "_trace_forward": {"_nrt": False},
+    "_forward": _NO_RC,
+    "_backward": _NO_RC,
+    "_trace_back": _NO_RC,
+    "_trace_forward": _NO_RC,
     "_viterbi": {},
     "_split_forward": {},
     "_split_backward": {},
