@@ -391,16 +391,21 @@ def _mixture_observation_model():
     return model
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 @pytest.mark.parametrize("criterion", ["fic", "ml"])
 def test_a_mixture_observation_with_every_observation_missing_fits(criterion):
     """Found by tests/test_fuzz_models.py: with no observed row the M-step's component
-    weights were reshaped to (-1, 0), which numpy cannot infer (ValueError). Nothing is
-    observed, so the log-likelihood is log 1 = 0."""
+    weights were reshaped to (-1, 0), which numpy cannot infer (ValueError), and (in its
+    long run) the start placed the centres at -inf, whose spread -inf - (-inf) numpy
+    warned of. Nothing is observed, so the log-likelihood is log 1 = 0, and the
+    parameters are the start's, finite."""
     data = {"observations": np.full((2, 3), np.nan)}
     result = fd.fit(_mixture_observation_model(), data, criterion=criterion, restarts=1,
                     max_iter=5)
     assert result.train_log_likelihood == pytest.approx(0.0, abs=1e-12)
     assert result.log_likelihood(data) == pytest.approx(0.0, abs=1e-12)
+    assert all(np.isfinite(np.asarray(v, dtype=float)).all()
+               for v in result.params["emissions"][0].values())
 
 
 def test_a_component_below_one_step_is_penalised_zero_not_a_negative_amount():

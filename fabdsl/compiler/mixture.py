@@ -519,6 +519,8 @@ class MixtureEmission(ObservedRows, Emission):
         inf = np.full((K, 1), np.inf)
         total, count = reduce("below", inf)
         total, N = total[:, 0], int(count[0, 0])
+        if N == 0:  # no observed row in any part: nothing to place the centres at
+            return np.zeros((K, J)), np.ones(K)
         levels = (np.arange(J) + 0.5) / J
         # per state and target: the J levels, then the data's minimum and maximum
         by_count = np.zeros((K, J + 2), dtype=bool)
