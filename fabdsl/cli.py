@@ -21,11 +21,13 @@ from .progress import Progress
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Every warning as one line, as docs/cli.md promises: fabdsl's own as they are worded,
+    any other (Python's about a model file, a library's) with its place and kind."""
     if issubclass(category, FabdslWarning):
-        print(f"fabdsl: warning: {message}", file=sys.stderr)
+        text = str(message)
     else:
-        print(warnings.formatwarning(message, category, filename, lineno, line),
-              file=sys.stderr, end="")
+        text = f"{filename}:{lineno}: {category.__name__}: {message}"
+    print(f"fabdsl: warning: {' '.join(text.split())}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

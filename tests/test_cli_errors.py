@@ -359,3 +359,17 @@ def test_subprocess_user_error_prints_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr
     assert proc.stdout == ""
     assert listing(tmp_path) == ["broken.npz"]
+
+
+def test_a_warning_from_the_model_file_is_one_line(capsys, tmp_path):
+    """docs/cli.md: every warning is one stderr line starting with "fabdsl: warning:",
+    including one that is not fabdsl's (here the model file's own, with a line break in
+    its message), which names its place and kind; it does not change the exit code."""
+    text = Path(SYNTHETIC).read_text(encoding="utf-8")
+    path = tmp_path / "model.py"
+    path.write_text("import warnings\nwarnings.warn('take care:\\nsecond line', UserWarning)\n"
+                    + text, encoding="utf-8")
+    assert main(["check", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert err.splitlines() == [
+        f"fabdsl: warning: {path}:2: UserWarning: take care: second line"]
