@@ -335,7 +335,7 @@ def test_jit_options_as_this_numba_takes_them(template, monkeypatch):
         exec(compile(source, template, "exec"), namespace)  # the template: plain Python
         return namespace["_JIT"]
 
-    assert fb_driver._takes_nrt_option()  # numba >= 0.60 has it
+    assert fb_driver._takes_nrt_option()  # the numba the tests run with has it
     assert fb_driver.options_known(text) == text
     found = jit_options(text)
     assert found["_forward" if template.startswith("viterbi") else "_forward_first"][

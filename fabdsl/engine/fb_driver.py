@@ -169,7 +169,7 @@ _NO_RC_LINE = '_NO_RC = {"_nrt": False}'
 
 @cache
 def _takes_nrt_option() -> bool:
-    """Whether this numba's jit takes ``_nrt`` (a private option, there since numba 0.4x)."""
+    """Whether this numba's jit takes ``_nrt`` (a private option; numba 0.68 has it)."""
     try:
         from numba.core.cpu import CPUTargetOptions
     except ImportError:
