@@ -100,11 +100,12 @@ def load_result(path_or_dict, model):
         raise FabdslError(
             f"{label} is not a result file (no {', '.join(map(repr, missing))}); for a "
             f"parameter file use fd.Decoder(model, path), which decodes with its parameters")
+    _check_fields(obj, label)
     compiled = load_model(model)
     _check_fitted_with(compiled, obj, label, "result")
     states, params = params_from_json(compiled, obj, label)
     rows = obj["states"]
-    occupancy = np.array([float(r.get("occupancy", np.nan)) for r in rows])
+    occupancy = np.array([float(r["occupancy"]) for r in rows])
     history = obj.get("history", [])
     try:
         return FitResult(
@@ -119,6 +120,45 @@ def load_result(path_or_dict, model):
             grid=obj.get("grid"), occupancy_sums=occupancy)
     except FabdslError as exc:
         raise FabdslError(f"{label}: {exc}") from None
+
+
+_NUMBER = (int, float, type(None))  # null: a non-finite value, as the writer writes it
+# The fields load_result reads besides the parameters, and the JSON types each may take;
+# the lists hold objects (one per trace entry, event, restart or grid point)
+_FIELDS = {"criterion": (str,), "wfic": _NUMBER, "log_likelihood": _NUMBER, "seed": (int,),
+           "options": (dict,), "converged": (bool,), "n_iter": (int,), "seconds": _NUMBER,
+           "weights": (dict,), "data": (dict,), "history": (list,), "events": (list,),
+           "restarts": (list,), "grid": (list, type(None))}
+_JSON_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false",
+               dict: "an object", list: "a list of objects", type(None): "null"}
+
+
+def _check_fields(obj: dict, label: str) -> None:
+    """Refuse a field of the wrong JSON type, naming it: the reader would fail on it
+    later, with a Python error that names nothing."""
+    from .result import _shown
+
+    def refuse(key, kinds, value):
+        names = " or ".join(_JSON_NAMES[k] for k in kinds if k is not int or float not in kinds)
+        raise FabdslError(f"{label}: {key!r} must be {names}, got {_shown(value)}")
+
+    for key, kinds in _FIELDS.items():
+        if key not in obj:
+            continue
+        value = obj[key]
+        if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
+            refuse(key, kinds, value)
+        if isinstance(value, list) and not all(isinstance(v, dict) for v in value):
+            refuse(key, kinds, value)
+    states = obj["states"]  # as read_result checks a file's: a dict may come without it
+    if not (isinstance(states, list) and states and all(isinstance(r, dict) for r in states)):
+        raise FabdslError(f"{label}: 'states' must be a non-empty list of objects, one per "
+                          f"state; got {_shown(states)}")
+    for k, row in enumerate(states):
+        value = row.get("occupancy")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise FabdslError(f"{label}: state {k} needs its 'occupancy', a number; got "
+                              f"{_shown(value)}")
 
 
 def _number(value) -> float:

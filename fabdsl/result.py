@@ -359,6 +359,9 @@ def read_result(path: str | Path, what: str = "result file") -> dict:
 
 
 def _shown(value) -> str:
-    """A short description of a JSON value, for an error message."""
-    text = json.dumps(value)
+    """A short description of a JSON value (or of another object), for an error message."""
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."

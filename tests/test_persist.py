@@ -63,6 +63,34 @@ def test_load_result_errors(tmp_path, fitted):
         fd.load_result(3, SYNTHETIC)
 
 
+@pytest.mark.parametrize("key, value, expected", [
+    ("options", None, "'options' must be an object, got null"),
+    ("n_iter", None, "'n_iter' must be an integer, got null"),
+    ("n_iter", 2.5, "'n_iter' must be an integer, got 2.5"),
+    ("seed", "0", "'seed' must be an integer, got \"0\""),
+    ("converged", 1, "'converged' must be true or false, got 1"),
+    ("wfic", "high", "'wfic' must be a number or null, got \"high\""),
+    ("seconds", [], "'seconds' must be a number or null, got \\[\\]"),
+    ("history", [1, 2], "'history' must be a list of objects, got \\[1, 2\\]"),
+    ("data", "x.npz", "'data' must be an object"),
+    ("states", [], "'states' must be a non-empty list of objects"),
+])
+def test_load_result_names_a_field_of_the_wrong_type(fitted, key, value, expected):
+    """Found by tests/test_fuzz.py's long run: a result whose 'options' or 'n_iter' was
+    null raised TypeError from deep inside; each field load_result reads is now checked,
+    and the error names the field, what it must be and what it was."""
+    result, _ = fitted
+    obj = result.to_dict()
+    obj[key] = value
+    with pytest.raises(fd.FabdslError, match=f"^result: {expected}"):
+        fd.load_result(obj, SYNTHETIC)
+    for occupancy in ("many", None, True):
+        bad = result.to_dict()
+        bad["states"][1]["occupancy"] = occupancy
+        with pytest.raises(fd.FabdslError, match="state 1 needs its 'occupancy', a number"):
+            fd.load_result(bad, SYNTHETIC)
+
+
 def test_pickles_in_this_process(fitted):
     result, sim = fitted
     copy = pickle.loads(pickle.dumps(result))
