@@ -430,17 +430,19 @@ def run_plot(args) -> int:
     inputs = [("result file", args.result), ("truth file", args.truth),
               ("data file", args.data), ("model file", args.model)]
     model = api.load_model(args.model) if args.model else None
-    drawings = _plot_drawings(plot, result, truth, model, args)
+    malformed = _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
+                                                           if args.truth else ""))
+    with malformed:  # which figures there are depends on the file's fields too
+        drawings = _plot_drawings(plot, result, truth, model, args)
     for name, _ in drawings:
         check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
-    figures = []
-    with _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
-                                                    if args.truth else "")):
-        for name, draw in drawings:
-            figures.append((draw(), out / name))
-    for fig, path in figures:
-        plot.save_figure(fig, path, inputs=inputs)
+    # every figure drawn and rendered before any is written: a field that breaks the
+    # last one (an absurd value breaks matplotlib's ticks at rendering) leaves no file
+    with malformed:
+        rendered = [(plot.render_png(draw()), out / name) for name, draw in drawings]
+    for png, path in rendered:
+        plot.write_png(png, path, inputs=inputs)
         print(f"wrote {path}")
     return 0
 

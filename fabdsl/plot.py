@@ -55,9 +55,20 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.0), **kwargs):
 def save_figure(fig, path: str | Path, dpi: int = 120, inputs=()) -> None:
     """Write `fig` as a PNG atomically: rendered in memory, then a temporary file renamed;
     `inputs` (``(description, path)``) are files `path` may not be."""
+    write_png(render_png(fig, dpi), path, inputs)
+
+
+def render_png(fig, dpi: int = 120) -> bytes:
+    """`fig` rendered as PNG bytes, in memory."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    write_atomic(path, lambda fh: fh.write(buf.getvalue()), what="figure", inputs=inputs)
+    return buf.getvalue()
+
+
+def write_png(png: bytes, path: str | Path, inputs=()) -> None:
+    """PNG bytes written atomically (a temporary file renamed); `inputs` as in
+    `save_figure`."""
+    write_atomic(path, lambda fh: fh.write(png), what="figure", inputs=inputs)
 
 
 def _as_dict(result) -> dict:

@@ -284,6 +284,9 @@ def test_a_model_file_that_exits_is_an_error(capsys, tmp_path, synthetic, comman
     lambda r: r.update(states=[]),
     lambda r: r.update(states=[None]),
     lambda r: r.update(states={"value": 1}),
+    # found by changing each field of a result in turn: a policy that is not an object,
+    # read while choosing the figures
+    lambda r: r["states"][0].update(policy=1),
 ])
 def test_plot_on_a_malformed_result_is_an_error(capsys, tmp_path, synthetic, damage):  # noqa: F811
     pytest.importorskip("matplotlib")
@@ -297,6 +300,32 @@ def test_plot_on_a_malformed_result_is_an_error(capsys, tmp_path, synthetic, dam
     good.unlink()
     err = fail_cleanly(capsys, tmp_path, ["plot", bad, "--out", tmp_path])
     assert "bad.json" in err or "no iteration history" in err
+
+
+def test_plot_writes_every_figure_or_none(capsys, tmp_path, synthetic, monkeypatch):  # noqa: F811
+    """Found by changing each field of a result in turn: a policy location of 1e308 broke
+    matplotlib's ticks only when the policies' figure was rendered, after the trace and
+    the transitions had been written. Every figure is now rendered before any is
+    written; here the third rendering fails as that one did."""
+    pytest.importorskip("matplotlib")
+    from fabdsl import plot
+
+    good = tmp_path / "good.json"
+    assert main(["fit", SYNTHETIC, str(synthetic["path"]), "--out", str(good), "--quiet",
+                 *FAST]) == 0
+    rendered = []
+    real = plot.render_png
+
+    def third_fails(fig, *args):
+        rendered.append(fig)
+        if len(rendered) == 3:
+            raise ValueError("arange: cannot compute length")
+        return real(fig, *args)
+
+    monkeypatch.setattr(plot, "render_png", third_fails)
+    err = fail_cleanly(capsys, tmp_path, ["plot", good, "--out", tmp_path])
+    assert "good.json: a field is missing or malformed (ValueError" in err
+    assert len(rendered) == 3
 
 
 def test_a_negative_seed_is_a_clear_error_in_the_api():
