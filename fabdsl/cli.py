@@ -9,13 +9,12 @@ at any point ends the run the same way.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import warnings
 from pathlib import Path
 
 from . import __version__, interrupt
-from .errors import FabdslError, FabdslWarning
+from .errors import FabdslError, FabdslWarning, one_line
 from .io.atomic import check_target, write_json, write_npz
 from .progress import Progress
 
@@ -27,7 +26,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
         text = str(message)
     else:
         text = f"{filename}:{lineno}: {category.__name__}: {message}"
-    print(f"fabdsl: warning: {' '.join(text.split())}", file=sys.stderr)
+    print(f"fabdsl: warning: {one_line(text)}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,12 +57,6 @@ def _main(argv) -> int:
         print(f"fabdsl: error: the run was ended by sys.exit({exc.code!r}) before it "
               f"finished; nothing was written", file=sys.stderr)
         return 2
-
-
-def one_line(message: str) -> str:
-    """`message` on one line: a library's text quoted in it (a parser's, say) may hold line
-    breaks, and an error is one line of standard error."""
-    return re.sub(r"\s*\n\s*", " ", message.strip())
 
 
 def _seed(text: str) -> int:

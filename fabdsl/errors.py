@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 
 class FabdslError(Exception):
     """A mistake in a model file, a data file or an option, explained in one paragraph."""
@@ -17,3 +19,9 @@ class DataError(FabdslError):
 
 class FabdslWarning(UserWarning):
     """Something a user should know that does not stop the run (an ignored data key)."""
+
+
+def one_line(message: str) -> str:
+    """`message` on one line: a library's text quoted in it (a parser's, a warning's) may
+    hold line breaks, and an error or a warning is one line of standard error."""
+    return re.sub(r"\s*\n\s*", " ", message.strip())

@@ -136,7 +136,7 @@ _JSON_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "tru
 def _check_fields(obj: dict, label: str) -> None:
     """Refuse a field of the wrong JSON type, naming it: the reader would fail on it
     later, with a Python error that names nothing."""
-    from .result import _shown
+    from .result import _shown, check_states
 
     def refuse(key, kinds, value):
         names = " or ".join(_JSON_NAMES[k] for k in kinds if k is not int or float not in kinds)
@@ -150,10 +150,8 @@ def _check_fields(obj: dict, label: str) -> None:
             refuse(key, kinds, value)
         if isinstance(value, list) and not all(isinstance(v, dict) for v in value):
             refuse(key, kinds, value)
-    states = obj["states"]  # as read_result checks a file's: a dict may come without it
-    if not (isinstance(states, list) and states and all(isinstance(r, dict) for r in states)):
-        raise FabdslError(f"{label}: 'states' must be a non-empty list of objects, one per "
-                          f"state; got {_shown(states)}")
+    states = obj["states"]
+    check_states(states, label)  # read_result checked a file's; a dict comes unchecked
     for k, row in enumerate(states):
         value = row.get("occupancy")
         if isinstance(value, bool) or not isinstance(value, (int, float)):

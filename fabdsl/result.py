@@ -351,11 +351,16 @@ def read_result(path: str | Path, what: str = "result file") -> dict:
         raise FabdslError(f"{what} {path}: not a readable JSON file ({exc})") from None
     if not isinstance(obj, dict) or "states" not in obj:
         raise FabdslError(f"{what} {path}: expected a JSON object with 'states'")
-    states = obj["states"]
-    if not (isinstance(states, list) and states and all(isinstance(s, dict) for s in states)):
-        raise FabdslError(f"{what} {path}: 'states' must be a non-empty list of objects, one "
-                          f"per state (docs/file-formats.md); got {_shown(states)}")
+    check_states(obj["states"], f"{what} {path}")
     return obj
+
+
+def check_states(states, label: str) -> None:
+    """Refuse a `states` that is not a non-empty list of objects, one per state: every
+    reader of a result walks that list."""
+    if not (isinstance(states, list) and states and all(isinstance(s, dict) for s in states)):
+        raise FabdslError(f"{label}: 'states' must be a non-empty list of objects, one per "
+                          f"state (docs/file-formats.md); got {_shown(states)}")
 
 
 def _shown(value) -> str:

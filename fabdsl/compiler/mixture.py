@@ -19,7 +19,7 @@ import itertools
 import numpy as np
 import sympy as sp
 
-from ..engine.criterion import log_count, support_floor
+from ..engine.criterion import fab_slope, log_count, support_floor
 from ..engine.problem import Emission
 from ..errors import FabdslError
 from ..language.structured import Mixture
@@ -297,10 +297,8 @@ class MixtureEmission(ObservedRows, Emission):
         zeros in the inactive ones would."""
         with np.errstate(divide="ignore"):
             extra = np.log(params["weights"])
-        if penalise:  # the FAB slope D_c / (2 W_kj); 0 below one step, where log_count is flat
-            occ = np.asarray(params["occupancy"], dtype=float)
-            extra = extra - np.divide(0.5 * self.D, occ, out=np.zeros_like(occ),
-                                      where=occ >= 1.0)
+        if penalise:  # the FAB slope D_c / (2 W_kj) of the component's own penalty
+            extra = extra - fab_slope(self.D, params["occupancy"])
         finite = rec.finite and bool(np.isfinite(extra[active]).all())
         J, K, N = rec.logs.shape
         r = np.zeros((J, K, N))

@@ -193,12 +193,19 @@ class NumericalMStep:
             for p in self.fam.free
         ])
 
-    def _unpack(self, u):
-        """One state's parameters, each (1, entries), from its unconstrained vector."""
-        fam, params, i = self.fam, {}, 0
+    def _layout(self) -> list[tuple]:
+        """(parameter, entries, unconstrained coordinates) of each free parameter, in
+        `_pack`'s order."""
+        fam, out = self.fam, []
         for p in fam.free:
             cols = fam.width if p.size is None else p.size
-            ucols = cols - 1 if p.constraint is simplex else cols
+            out.append((p, cols, cols - 1 if p.constraint is simplex else cols))
+        return out
+
+    def _unpack(self, u):
+        """One state's parameters, each (1, entries), from its unconstrained vector."""
+        params, i = {}, 0
+        for p, _, ucols in self._layout():
             params[p.name] = p.constraint.from_unconstrained(u[i : i + ucols].reshape(1, ucols))
             i += ucols
         return params
@@ -259,16 +266,16 @@ class NumericalMStep:
         return self._unpack(res.x)
 
     def _bounds(self, floor) -> list[tuple]:
-        """L-BFGS-B's bounds on the unconstrained coordinates (`_pack`'s order): log of the
-        floor below a positive scalar parameter, none elsewhere."""
-        fam, out = self.fam, []
-        for p in fam.free:
-            cols = fam.width if p.size is None else p.size
+        """L-BFGS-B's bounds on the unconstrained coordinates (`_pack`'s order): the floor,
+        unconstrained, below a positive scalar parameter; none elsewhere."""
+        out = []
+        for p, cols, ucols in self._layout():
             if p.constraint is positive and p.size is None:
                 at = np.broadcast_to(np.asarray(floor, dtype=float), (cols,))
-                out += [(float(np.log(f)) if f > 0 else None, None) for f in at]
+                out += [(float(p.constraint.to_unconstrained(f)) if f > 0 else None, None)
+                        for f in at]
             else:
-                out += [(None, None)] * (cols - 1 if p.constraint is simplex else cols)
+                out += [(None, None)] * ucols
         return out
 
     def _state_objective(self, reduce, k, total, u):

@@ -103,7 +103,7 @@ class SoftmaxTransition(InputDrivenTransition):
         c = stats[self.valid]  # (M', K, K) expected pair counts of the real transitions
         Z = self.Z[self.valid]
         warm = None if previous is None else previous.get("coef")
-        if warm is not None and warm.shape != (K, K, self.P):
+        if np.shape(warm) != (K, K, self.P):
             warm = None
         coef = np.zeros((K, K, self.P))
         for i in range(K):

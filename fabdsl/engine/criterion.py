@@ -65,13 +65,15 @@ def penalty_from(terms: list[PenaltyTerm], occupancies: list[np.ndarray]) -> flo
 
 
 def fab_scales(terms: list[PenaltyTerm], occupancies: list[np.ndarray]) -> list[np.ndarray]:
-    """D_k / (2 occupancy_k) of each term: the slope of its log penalty at q_prev (0 where
-    the occupancy is below 1, where `log_count` is flat)."""
-    out = []
-    for term, occ in zip(terms, occupancies, strict=True):
-        occ = np.asarray(occ, dtype=float)
-        out.append(np.divide(0.5 * term.D, occ, out=np.zeros_like(occ), where=occ >= 1.0))
-    return out
+    """D_k / (2 occupancy_k) of each term: the slope of its log penalty at q_prev."""
+    return [fab_slope(term.D, occ) for term, occ in zip(terms, occupancies, strict=True)]
+
+
+def fab_slope(D, occ) -> np.ndarray:
+    """D / (2 N), the slope of the penalty (D / 2) `log_count`(N); 0 where N is below 1,
+    where `log_count` is flat."""
+    occ = np.asarray(occ, dtype=float)
+    return np.divide(0.5 * D, occ, out=np.zeros_like(occ), where=occ >= 1.0)
 
 
 def support_floor(D: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, one_line
 
 CSV_SUFFIXES = (".csv", ".tsv")
 PARQUET_SUFFIXES = (".parquet", ".pq")
@@ -74,9 +74,9 @@ def read_table(path: str | Path):
                         f"names and one row per step") from None
     except Exception as exc:  # noqa: BLE001 - parsers raise many types on a damaged file
         kind = "Parquet" if suffix in PARQUET_SUFFIXES else "CSV"
-        detail = " ".join(str(exc).split())  # pandas' C parser ends its text with "\n"
+        # one line: pandas' C parser ends its text with a line break
         raise DataError(f"{what}: cannot be read as a {kind} table "
-                        f"({type(exc).__name__}: {detail})") from None
+                        f"({type(exc).__name__}: {one_line(str(exc))})") from None
 
 
 @dataclass
