@@ -320,6 +320,18 @@ def run_evaluate(args) -> int:
     return 0
 
 
+def _judgeable(model, path) -> None:
+    """Refuse, naming the model file, a model whose fits off-policy evaluation cannot
+    judge: it needs a policy, and a reward expression to simulate rewards with."""
+    if model.policy is None:
+        raise FabdslError(f"evaluate: model file {path} declares no action, so a result "
+                          f"fitted with it has no policy to judge from the logs")
+    if model.reward_kind != "expression":
+        raise FabdslError(f"evaluate: model file {path} declares no reward expression "
+                          f"({model.reward_kind} rewards); the model-based and doubly robust "
+                          f"estimates simulate rewards: declare model.reward(expression)")
+
+
 def run_evaluate_offline(args) -> int:
     from . import api, persist
     from .offline import ESTIMATORS, evaluate_offline
@@ -339,6 +351,7 @@ def run_evaluate_offline(args) -> int:
     if args.json:
         check_target(args.json, "evaluation file", inputs)
     model = api.load_model(args.model)
+    _judgeable(model, args.model)
     result = persist.load_result(args.result, model)
     behaviour = persist.load_result(args.behaviour, model) if args.behaviour else None
     data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)

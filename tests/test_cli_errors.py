@@ -342,6 +342,36 @@ def test_simulate_with_parameters_file_missing(capsys, tmp_path):
     assert "truth.json" in err
 
 
+@pytest.mark.parametrize("declaration, fault", [
+    ("", "declares no action"),  # an HMM: nothing to judge
+    ("a = model.action(fd.Real())\nmodel.act(a, fd.Normal(loc=fd.free(), scale=1))\n",
+     "declares no reward expression"),  # a policy, but no reward to simulate
+])
+def test_evaluate_from_logs_names_the_model_file_that_cannot_be_judged(
+        capsys, tmp_path, declaration, fault):
+    """The refusal names the model file and the declaration missing, not the API function
+    the command calls; a real result of that model is given, so nothing else is at fault."""
+    import fabdsl as fd
+
+    model = write_model(tmp_path, "unjudgeable.py", HEADER
+                        + 'model = fd.Model("m", states=fd.States(max=2))\n'
+                        + "o = model.observation(fd.Real())\n"
+                        + "model.observe(o, fd.Normal(loc=fd.free(), scale=1))\n"
+                        + declaration)
+    rng = np.random.default_rng(0)
+    arrays = {"observations": rng.normal(size=(N, T))}
+    if declaration:
+        arrays["actions"] = rng.normal(size=(N, T))
+    data = save(tmp_path, "logs.npz", **arrays)
+    result = tmp_path / "result.json"
+    fd.fit(model, data, restarts=1, max_iter=5).save(result)
+    out = tmp_path / "evaluation.json"
+    err = fail_cleanly(capsys, tmp_path, ["evaluate", result, "--data", data, "--model", model,
+                                          "--json", out], out)
+    assert "unjudgeable.py" in err and fault in err
+    assert "evaluate_offline" not in err
+
+
 # ---- the real command line --------------------------------------------------------------
 
 def test_subprocess_user_error_prints_no_traceback(tmp_path):
