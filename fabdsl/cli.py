@@ -298,6 +298,7 @@ def run_evaluate(args) -> int:
                           "JSON) or logs to judge the agent from (--data LOGS --model MODEL)")
     _at_least(1, ("--agents", args.agents), ("--steps", args.steps))
     env_model = api.load_model(args.env)
+    _simulable(env_model, args.env)
     agent_model = api.load_model(args.model) if args.model else env_model
     inputs = [("result file", args.result), ("environment model file", args.env),
               ("parameters file", args.params), ("model file", args.model)]
@@ -318,6 +319,17 @@ def run_evaluate(args) -> int:
         write_json(args.json, out, what="evaluation file", inputs=inputs)
         print(f"evaluation written to {args.json}")
     return 0
+
+
+def _simulable(model, path) -> None:
+    """Refuse, naming the file, an environment agents cannot act and be rewarded in."""
+    if model.policy is None:
+        raise FabdslError(f"evaluate: environment model file {path} declares no action "
+                          f"space, so agents cannot act in it")
+    if model.reward_kind != "expression":
+        raise FabdslError(f"evaluate: environment model file {path} declares no reward "
+                          f"expression ({model.reward_kind} rewards), so a simulated step has "
+                          f"no reward: declare model.reward(expression)")
 
 
 def _judgeable(model, path) -> None:

@@ -390,7 +390,13 @@ def test_cli_evaluate_errors(capsys, tmp_path, fitted):
     assert "action space is discrete(3), the environment's real" in err
     # an environment without actions or reward
     err = fail(capsys, ["evaluate", fitted, "--env", HMM, "--params", HMM_TRUTH])
-    assert "declares no action space" in err
+    assert "declares no action space" in err and Path(HMM).name in err
+    unrewarded = tmp_path / "unrewarded.py"
+    unrewarded.write_text("\n".join(line for line in Path(SYNTHETIC).read_text().splitlines()
+                                    if not line.startswith("model.reward(")))
+    err = fail(capsys, ["evaluate", fitted, "--env", unrewarded, "--params", TRUTH,
+                        "--model", SYNTHETIC])
+    assert "unrewarded.py declares no reward expression" in err
     err = fail(capsys, ["evaluate", fitted, *base, "--agents", 0])
     assert "--agents 0" in err
     out = tmp_path / "missing" / "e.json"
