@@ -75,12 +75,12 @@ def resolve_parameters(source, params=None, what: str = "agent"
     else:
         raise FabdslError(f"{what}: params must be a dict or a file path, got "
                           f"{type(params).__name__}")
-    _check_fitted_with(compiled, obj, label, what)
+    check_fitted_with(compiled, obj, label, what)
     states, internal = params_from_json(compiled, obj, label)
     return compiled, states, internal, f"model {compiled.name!r} with {label} (K = {len(states)})"
 
 
-def _check_fitted_with(compiled: CompiledModel, obj: dict, label: str, what: str) -> None:
+def check_fitted_with(compiled: CompiledModel, obj: dict, label: str, what: str) -> None:
     """A result file names the model it was fitted with: another model is an error (its
     parameters would not fit), another version of the same model a warning."""
     fitted = obj.get("model")

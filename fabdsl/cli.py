@@ -448,16 +448,29 @@ def run_plot(args) -> int:
     inputs = [("result file", args.result), ("truth file", args.truth),
               ("data file", args.data), ("model file", args.model)]
     model = api.load_model(args.model) if args.model else None
+    if model is not None:
+        from .agent import check_fitted_with
+
+        check_fitted_with(model, result, f"result file {args.result}", "plot")
+    data = None
+    if args.data is not None:  # read once for every figure, and the sequence checked
+        data = api.load_data(args.data, model)
+        if not 0 <= args.sequence < data.n_sequences:
+            raise FabdslError(f"--sequence {args.sequence}: data file {args.data} holds "
+                              f"sequences 0 to {data.n_sequences - 1}")
     malformed = _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
                                                            if args.truth else ""))
     with malformed:  # which figures there are depends on the file's fields too
-        drawings = _plot_drawings(plot, result, truth, model, args)
+        drawings = _plot_drawings(plot, result, truth, model, data, args.sequence)
     for name, _ in drawings:
         check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
     # every figure drawn and rendered before any is written: a field that breaks the
     # last one (an absurd value breaks matplotlib's ticks at rendering) leaves no file
-    with malformed:
+    with malformed, warnings.catch_warnings():
+        # each figure of the model decodes the result anew; its version was checked above
+        warnings.filterwarnings("ignore", "parameters was fitted with another version",
+                                FabdslWarning)
         rendered = [(plot.render_png(draw()), out / name) for name, draw in drawings]
     for png, path in rendered:
         plot.write_png(png, path, inputs=inputs)
@@ -465,7 +478,7 @@ def run_plot(args) -> int:
     return 0
 
 
-def _plot_drawings(plot, result: dict, truth, model, args) -> list:
+def _plot_drawings(plot, result: dict, truth, model, data, i: int) -> list:
     """(file name, function returning the figure) of every figure `plot` draws: the trace
     and the transitions always; with the model, each state's policy and observation
     densities from the compiled log-densities (any family), else the policy from the
@@ -498,12 +511,12 @@ def _plot_drawings(plot, result: dict, truth, model, args) -> list:
     else:
         print("no policies.png: the result has no Normal or Laplace policy to draw from the "
               "file alone; give --model MODEL to draw any family's densities")
-    if args.data is not None:
-        out.append(("posterior.png", lambda: plot.plot_posterior(
-            result, args.data, i=args.sequence, model=model)))
+    if data is not None:
+        out.append(("posterior.png", lambda: plot.plot_posterior(result, data, i=i,
+                                                                 model=model)))
         if model.policy is not None:
-            out.append(("sequence.png", lambda: plot.plot_sequence(
-                result, args.data, i=args.sequence, model=model)))
+            out.append(("sequence.png", lambda: plot.plot_sequence(result, data, i=i,
+                                                                   model=model)))
     return out
 
 

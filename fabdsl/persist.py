@@ -80,7 +80,7 @@ def load_result(path_or_dict, model):
     -------
     FitResult
     """
-    from .agent import _check_fitted_with
+    from .agent import check_fitted_with
     from .api import load_model
     from .io.params import params_from_json
     from .result import FitResult, read_result
@@ -102,7 +102,7 @@ def load_result(path_or_dict, model):
             f"parameter file use fd.Decoder(model, path), which decodes with its parameters")
     _check_fields(obj, label)
     compiled = load_model(model)
-    _check_fitted_with(compiled, obj, label, "result")
+    check_fitted_with(compiled, obj, label, "result")
     states, params = params_from_json(compiled, obj, label)
     rows = obj["states"]
     occupancy = np.array([float(r["occupancy"]) for r in rows])

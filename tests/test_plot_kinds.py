@@ -174,6 +174,36 @@ def test_cli_plot_for_an_hmm_and_a_categorical_policy(tmp_path, hmm_fit, capsys)
     capsys.readouterr()
 
 
+def test_cli_plot_names_the_result_file_and_the_sequence_at_fault(tmp_path, hmm_fit, capsys):
+    """Another model names the result file (the message said "parameters ... the decoder's
+    model"); a sequence past the data names --sequence and the data file (it named the
+    API's plot_posterior); another version of the model is one warning naming the result
+    file (there was one per figure, naming "parameters"). Nothing is written."""
+    result, sim = hmm_fit
+    res, data, out = tmp_path / "hmm.json", tmp_path / "hmm.npz", tmp_path / "figures"
+    result.save(res)
+    np.savez(data, **sim)
+
+    def refused(*argv):
+        assert main(["plot", str(res), "--out", str(out), *map(str, argv)]) == 2
+        assert not any(out.iterdir())
+        return capsys.readouterr().err
+
+    err = refused("--model", SYNTHETIC)
+    assert f"result file {res} was fitted with model 'gaussian-hmm'" in err
+    assert "the plot's model is 'paper-synthetic'" in err
+    n = len(sim["observations"])
+    err = refused("--model", GAUSSIAN, "--data", data, "--sequence", n)
+    assert f"--sequence {n}: data file {data} holds sequences 0 to {n - 1}" in err
+    edited = tmp_path / "gaussian_hmm.py"
+    edited.write_text(Path(GAUSSIAN).read_text() + "\n# edited\n")
+    assert main(["plot", str(res), "--out", str(out), "--model", str(edited),
+                 "--data", str(data)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("fabdsl: warning:") == 1, err
+    assert f"result file {res} was fitted with another version" in err
+
+
 def test_a_linear_gaussian_policy_is_left_out_with_the_reason():
     model = fd.load_model(ROOT / "tests" / "models" / "linear_policy.py")
     assert "features" in plot.undrawable(model.policy)
