@@ -231,7 +231,7 @@ def run_fit(args) -> int:
         _at_least(1, ("--max-states", args.max_states))
     inputs = [("model file", args.model)] + [("data file", d) for d in args.data]
     if args.out:
-        check_target(args.out, "result file", inputs)
+        check_target(args.out, "result file", inputs, ".json")
     if args.dask and (args.sequence or args.order or any(map(is_table_path, args.data))):
         raise FabdslError("--dask reads .npz shards on the workers; convert a table to "
                           ".npz shards first, or fit it without --dask")
@@ -303,7 +303,7 @@ def run_evaluate(args) -> int:
     inputs = [("result file", args.result), ("environment model file", args.env),
               ("parameters file", args.params), ("model file", args.model)]
     if args.json:
-        check_target(args.json, "evaluation file", inputs)
+        check_target(args.json, "evaluation file", inputs, ".json")
     evaluation = agent.evaluate(args.result, env_model, args.params, n_agents=args.agents,
                                 n_steps=args.steps, seed=args.seed, model=agent_model)
     print(f"agent: {evaluation.agent}")
@@ -361,7 +361,7 @@ def run_evaluate_offline(args) -> int:
     inputs = [("result file", args.result), ("model file", args.model),
               ("behaviour file", args.behaviour)] + [("data file", d) for d in args.data]
     if args.json:
-        check_target(args.json, "evaluation file", inputs)
+        check_target(args.json, "evaluation file", inputs, ".json")
     model = api.load_model(args.model)
     _judgeable(model, args.model)
     result = persist.load_result(args.result, model)
@@ -396,7 +396,7 @@ def run_simulate(args) -> int:
     from . import api
 
     inputs = [("model file", args.model), ("parameters file", args.params)]
-    check_target(args.out, "data file", inputs)
+    check_target(args.out, "data file", inputs, ".npz")
     model = api.load_model(args.model)
     arrays = api.simulate(model, args.params, n=args.n, T=args.T, seed=args.seed,
                           record_rewards=args.record_rewards,
@@ -413,7 +413,7 @@ def run_decode(args) -> int:
 
     inputs = [("model file", args.model), ("parameters file", args.params)] + \
         [("data file", d) for d in args.data]
-    check_target(args.out, "decoded file", inputs)
+    check_target(args.out, "decoded file", inputs, ".npz")
     model = api.load_model(args.model)
     decoder = Decoder(model, args.params)
     data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)

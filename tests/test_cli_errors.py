@@ -342,6 +342,39 @@ def test_simulate_with_parameters_file_missing(capsys, tmp_path):
     assert "truth.json" in err
 
 
+@pytest.mark.parametrize("command, name, suffix", [
+    ("fit", "result", ".json"), ("fit", "result.npz", ".json"),
+    ("simulate", "logs.csv", ".npz"), ("simulate", "logs.parquet", ".npz"),
+    ("decode", "decoded.json", ".npz"), ("evaluate", "evaluation.txt", ".json"),
+])
+def test_an_output_named_for_another_format_is_refused(capsys, tmp_path, synthetic, command,
+                                                      name, suffix):
+    """A data file named logs.csv would be read back as a table, a result named result.npz
+    as a data file: the name must end with the format's suffix, checked before any work."""
+    out = tmp_path / name
+    result = tmp_path / "fit.json"
+    if command == "evaluate":
+        assert main([str(a) for a in fit_args(SYNTHETIC, synthetic["path"], result)]) == 0
+        capsys.readouterr()
+    argv = {"fit": fit_args(SYNTHETIC, synthetic["path"], out),
+            "simulate": ["simulate", SYNTHETIC, "--params", TRUTH, "--n", "2", "--T", "3",
+                         "-o", out],
+            "decode": ["decode", SYNTHETIC, synthetic["path"], "--params", TRUTH,
+                       "--out", out],
+            "evaluate": ["evaluate", result, "--data", synthetic["path"], "--model",
+                         SYNTHETIC, "--json", out]}[command]
+    err = fail_cleanly(capsys, tmp_path, argv, out)
+    assert f"{out}: it is written in the {suffix} format" in err
+    assert str(out.with_suffix(suffix)) in err
+    # the suffix in capitals is the same format
+    capital = tmp_path / f"ok{suffix.upper()}"
+    argv[argv.index(out)] = capital
+    if command == "evaluate":
+        argv += ["--boot", "5", "--model-boot", "0"]
+    assert main([str(a) for a in argv]) == 0 and capital.exists()
+    capsys.readouterr()
+
+
 @pytest.mark.parametrize("declaration, fault", [
     ("", "declares no action"),  # an HMM: nothing to judge
     ("a = model.action(fd.Real())\nmodel.act(a, fd.Normal(loc=fd.free(), scale=1))\n",

@@ -30,7 +30,8 @@ from ..errors import FabdslError
 
 
 def check_target(path: str | Path, what: str = "output file",
-                 inputs: Iterable[tuple[str, str | Path]] = ()) -> Path:
+                 inputs: Iterable[tuple[str, str | Path]] = (),
+                 suffix: str | None = None) -> Path:
     """Refuse an output `path` the policy forbids; returns it as a Path.
 
     Parameters
@@ -41,8 +42,14 @@ def check_target(path: str | Path, what: str = "output file",
         What the file is, for messages ("result file").
     inputs
         ``(description, path)`` of every file the command reads ("data file", ...).
+    suffix
+        The suffix the file's format has (".npz"), which its name must end with: a data
+        file named ``logs.csv`` would be read back as a table.
     """
     path = Path(path)
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise FabdslError(f"{what} {path}: it is written in the {suffix} format, so its name "
+                          f"must end with {suffix} (for example {path.with_suffix(suffix)})")
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise FabdslError(f"{what} {path} cannot be written: the folder {directory} does not "
