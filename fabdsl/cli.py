@@ -229,6 +229,13 @@ def run_fit(args) -> int:
 
     if args.max_states is not None:
         _at_least(1, ("--max-states", args.max_states))
+    # named as the user typed them (the API's own checks name its keyword arguments)
+    _at_least(1, ("--restarts", args.restarts), ("--max-iter", args.max_iter),
+              ("--jobs", args.jobs))
+    if args.criterion == "cv":
+        _at_least(2, ("--folds", args.folds))
+    if not args.tol >= 0:  # NaN too
+        raise FabdslError(f"--tol {args.tol}: expected a number of at least 0")
     inputs = [("model file", args.model)] + [("data file", d) for d in args.data]
     if args.out:
         check_target(args.out, "result file", inputs, ".json")

@@ -291,6 +291,21 @@ def test_max_states_zero(capsys, tmp_path, synthetic):
     assert "--max-states" in err
 
 
+@pytest.mark.parametrize("options, named", [
+    (["--jobs", "0"], "--jobs 0"), (["--max-iter", "0"], "--max-iter 0"),
+    (["--restarts", "0"], "--restarts 0"), (["--tol", "-1"], "--tol -1.0"),
+    (["--tol", "nan"], "--tol nan"), (["--criterion", "cv", "--folds", "1"], "--folds 1"),
+])
+def test_a_fit_option_out_of_range_is_named_as_typed(capsys, tmp_path, synthetic, options,
+                                                      named):
+    """The message names the flag and the value given (the API's check named its keyword,
+    "max_iter must be ..."), before any work."""
+    out = tmp_path / "result.json"
+    err = fail_cleanly(capsys, tmp_path, ["fit", SYNTHETIC, synthetic["path"], "--out", out,
+                                          *options], out)
+    assert f"error: {named}: expected" in err
+
+
 def test_negative_weights_under_the_raw_transform(capsys, tmp_path, synthetic):
     out = tmp_path / "result.json"
     model = FIXTURES / "raw_negative.py"
