@@ -402,6 +402,7 @@ def run_simulate(args) -> int:
 
     from . import api
 
+    _at_least(1, ("--n", args.n), ("--T", args.T))
     inputs = [("model file", args.model), ("parameters file", args.params)]
     check_target(args.out, "data file", inputs, ".npz")
     model = api.load_model(args.model)

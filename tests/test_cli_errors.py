@@ -349,6 +349,14 @@ def test_simulate_with_parameters_that_do_not_fit_the_model_names_the_file(capsy
     assert "paper_synthetic.truth.json" in err
 
 
+@pytest.mark.parametrize("n, T, named", [("0", "3", "--n 0"), ("2", "-1", "--T -1")])
+def test_simulate_counts_out_of_range_are_named_as_typed(capsys, tmp_path, n, T, named):
+    out = tmp_path / "data.npz"
+    err = fail_cleanly(capsys, tmp_path, ["simulate", SYNTHETIC, "--params", TRUTH, "--n", n,
+                                          "--T", T, "-o", out], out)
+    assert f"error: {named}: expected an integer of at least 1" in err
+
+
 def test_simulate_with_parameters_file_missing(capsys, tmp_path):
     out = tmp_path / "data.npz"
     err = fail_cleanly(capsys, tmp_path, ["simulate", SYNTHETIC, "--params",
