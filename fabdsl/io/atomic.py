@@ -47,9 +47,6 @@ def check_target(path: str | Path, what: str = "output file",
         file named ``logs.csv`` would be read back as a table.
     """
     path = Path(path)
-    if suffix is not None and path.suffix.lower() != suffix:
-        raise FabdslError(f"{what} {path}: it is written in the {suffix} format, so its name "
-                          f"must end with {suffix} (for example {path.with_suffix(suffix)})")
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise FabdslError(f"{what} {path} cannot be written: the folder {directory} does not "
@@ -73,6 +70,9 @@ def check_target(path: str | Path, what: str = "output file",
         if source is not None and _same(path, Path(source)):
             raise FabdslError(f"{what} {path} is the {description} {source}; writing it "
                               f"would overwrite an input: choose another name")
+    if suffix is not None and path.suffix.lower() != suffix:  # after what is worse
+        raise FabdslError(f"{what} {path}: it is written in the {suffix} format, so its name "
+                          f"must end with {suffix} (for example {path.with_suffix(suffix)})")
     return path
 
 
