@@ -305,7 +305,8 @@ def run_evaluate(args) -> int:
                           "JSON) or logs to judge the agent from (--data LOGS --model MODEL)")
     _at_least(1, ("--agents", args.agents), ("--steps", args.steps))
     env_model = api.load_model(args.env)
-    _simulable(env_model, args.env)
+    _acts_and_rewards(env_model, f"environment model file {args.env}",
+                      " space, so agents cannot act in it", ", so a simulated step has no reward")
     agent_model = api.load_model(args.model) if args.model else env_model
     inputs = [("result file", args.result), ("environment model file", args.env),
               ("parameters file", args.params), ("model file", args.model)]
@@ -328,27 +329,15 @@ def run_evaluate(args) -> int:
     return 0
 
 
-def _simulable(model, path) -> None:
-    """Refuse, naming the file, an environment agents cannot act and be rewarded in."""
+def _acts_and_rewards(model, file: str, no_action: str, no_reward: str) -> None:
+    """Refuse, naming `file`, a model that `evaluate` cannot use: it must declare an action
+    and a reward expression; `no_action` and `no_reward` say what each is needed for."""
     if model.policy is None:
-        raise FabdslError(f"evaluate: environment model file {path} declares no action "
-                          f"space, so agents cannot act in it")
+        raise FabdslError(f"evaluate: {file} declares no action{no_action}")
     if model.reward_kind != "expression":
-        raise FabdslError(f"evaluate: environment model file {path} declares no reward "
-                          f"expression ({model.reward_kind} rewards), so a simulated step has "
-                          f"no reward: declare model.reward(expression)")
-
-
-def _judgeable(model, path) -> None:
-    """Refuse, naming the model file, a model whose fits off-policy evaluation cannot
-    judge: it needs a policy, and a reward expression to simulate rewards with."""
-    if model.policy is None:
-        raise FabdslError(f"evaluate: model file {path} declares no action, so a result "
-                          f"fitted with it has no policy to judge from the logs")
-    if model.reward_kind != "expression":
-        raise FabdslError(f"evaluate: model file {path} declares no reward expression "
-                          f"({model.reward_kind} rewards); the model-based and doubly robust "
-                          f"estimates simulate rewards: declare model.reward(expression)")
+        raise FabdslError(f"evaluate: {file} declares no reward expression "
+                          f"({model.reward_kind} rewards){no_reward}: declare "
+                          f"model.reward(expression)")
 
 
 def run_evaluate_offline(args) -> int:
@@ -370,7 +359,9 @@ def run_evaluate_offline(args) -> int:
     if args.json:
         check_target(args.json, "evaluation file", inputs, ".json")
     model = api.load_model(args.model)
-    _judgeable(model, args.model)
+    _acts_and_rewards(model, f"model file {args.model}",
+                      ", so a result fitted with it has no policy to judge from the logs",
+                      "; the model-based and doubly robust estimates simulate rewards")
     result = persist.load_result(args.result, model)
     behaviour = persist.load_result(args.behaviour, model) if args.behaviour else None
     data = api.load_data(args.data, model, sequence=args.sequence, order=args.order)
