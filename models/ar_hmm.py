@@ -2,8 +2,9 @@
 
 `model.lag(o)` is the previous observation o_{t-1} (0 before each sequence's first
 step); with the `fd.coef` coefficients it enters the Normal's mean, so each state has
-3 free parameters (b, phi, scale), fitted by a numerical weighted-ML M-step. `fabdsl
-simulate` generates the series step by step.
+3 free parameters (b, phi, scale), fitted by weighted least squares (the closed form
+sympy derives; `fabdsl check` shows it). `fabdsl simulate` generates the series step by
+step.
 
 Simulated example (examples/ar_hmm.truth.json: a persistent regime around 2 and a
 mean-reverting one around -1):

@@ -9,10 +9,14 @@ GLM-HMM simulated from known coefficients for recovery.
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
 import pytest
+from fuzzing import fuzz_settings
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy import optimize, stats
 from scipy.special import expit, log_softmax
 from test_monotonic import assert_rising_path, fic_path
@@ -198,6 +202,68 @@ def test_regression_mstep_is_weighted_least_squares():
         sd = np.sqrt(np.sum(w[:, k] * (y - Z @ beta) ** 2) / w[:, k].sum())
         np.testing.assert_allclose([got["b0"][k, 0], got["b1"][k, 0], got["scale"][k, 0]],
                                    [*beta, sd], rtol=1e-6)
+
+
+
+def test_a_regression_on_inputs_has_a_closed_form_mstep():
+    """sympy solves a Normal whose loc is linear in the coefficients, the inputs being data
+    to it (it was L-BFGS: the fits of models/ar_hmm.py took 7 to 12 times longer); a
+    logistic or a log-linear rate stays numerical, and the fused kernel, which reads the
+    value alone, refuses a family with inputs."""
+    from fabdsl.compiler.fused import NotFusableError, fused_functions
+
+    fam = compile_model(regression_model()).observation
+    assert fam.mstep.kind == "closed-form" and fam.mstep.centred
+    assert any("u is the input minus c_u" in line for line in fam.describe_lines())
+    assert compile_model(bernoulli_model()).observation.mstep.kind == "numerical"
+    assert compile_model(poisson_model()).observation.mstep.kind == "numerical"
+    with pytest.raises(NotFusableError, match="uses the inputs u"):
+        fused_functions(fam)
+
+
+@functools.cache
+def _regression_family():
+    return compile_model(regression_model()).observation  # once: 1 s, not per example
+
+
+@fuzz_settings(40)
+@given(offset=st.sampled_from([0.0, 3.0, 1e2, 1e4, 1e6]), spread=st.floats(0.05, 20),
+       slope=st.floats(-5, 5), noise=st.floats(0.05, 5), N=st.integers(6, 300),
+       seed=st.integers(0, 2**16))
+def test_the_closed_form_regression_is_weighted_least_squares_at_any_offset(
+        offset, spread, slope, noise, N, seed):
+    """Against least squares on inputs centred at their weighted mean, and at least as high
+    a weighted likelihood as the L-BFGS M-step reaches. The roots centre the value and
+    the input per state: on raw sums, an input whose mean is 10^4 times its spread lost
+    8 digits of the slope, and at 10^6 all of them."""
+    from fabdsl.compiler.family import LocalRows
+    from fabdsl.compiler.mstep import NumericalMStep
+
+    fam = _regression_family()
+    rng = np.random.default_rng(seed)
+    u = rng.normal(offset, spread, size=N)
+    y = offset + 1.0 + slope * (u - offset) + rng.normal(scale=noise, size=N)
+    w = _weighted(rng, N)
+    values, floor = np.array([1.0, 2.0]), np.full(1, 1e-6)
+    got = fam.fit(np.c_[y, u], w, values, None, floor)
+    num = NumericalMStep(fam, "reference")
+    start = {"b0": np.zeros((2, 1)), "b1": np.zeros((2, 1)), "scale": np.ones((2, 1))}
+    lbfgs = num.solve(LocalRows(num, np.c_[y, u], w, values), values, start, floor)
+    for k in range(2):
+        d = np.sum(w[:, k] * u) / w[:, k].sum()
+        Z = np.c_[np.ones(N), u - d]
+        beta = np.linalg.solve(Z.T @ (w[:, k, None] * Z), Z.T @ (w[:, k] * y))
+        sd = np.sqrt(np.sum(w[:, k] * (y - Z @ beta) ** 2) / w[:, k].sum())
+        np.testing.assert_allclose(got["b1"][k, 0], beta[1], rtol=1e-7, atol=1e-9 * noise)
+        np.testing.assert_allclose(got["b0"][k, 0] + got["b1"][k, 0] * d, beta[0],
+                                   rtol=1e-9, atol=1e-9 * noise)
+        np.testing.assert_allclose(got["scale"][k, 0], sd, rtol=1e-7)
+
+        def loglik(p, k=k):
+            loc = p["b0"][k, 0] + p["b1"][k, 0] * u
+            return np.sum(w[:, k] * stats.norm.logpdf(y, loc, p["scale"][k, 0]))
+
+        assert loglik(got) >= loglik(lbfgs) - 1e-9 * abs(loglik(lbfgs))
 
 
 # ---- penalties against a hand count ----------------------------------------------------------

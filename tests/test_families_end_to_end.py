@@ -85,9 +85,9 @@ def test_solved_mstep_is_cached_and_a_corrupt_entry_is_a_miss(tmp_path, monkeypa
 
     original = family_module.derive_closed_form
 
-    def counting(*args):
+    def counting(*args, **kwargs):
         calls.append(1)
-        return original(*args)
+        return original(*args, **kwargs)
 
     monkeypatch.setattr(family_module, "derive_closed_form", counting)
     fd.load_model("models/paper_synthetic.py")

@@ -61,6 +61,9 @@ CASES = {
                   4),
     "student-wfic": (STUDENT, _student_truth(), 24, 25, "wfic", 4),
     "discrete-wfic": (DISCRETE, _discrete_truth(), 24, 25, "wfic", 3),
+    # a closed-form M-step over a lagged input: the input's centre is summed over shards
+    "ar-fic": (ROOT / "models" / "ar_hmm.py", ROOT / "examples" / "ar_hmm.truth.json", 24, 30,
+               "fic", 3),
 }
 
 
@@ -189,7 +192,7 @@ def client():
         yield c
 
 
-@pytest.mark.parametrize("case", ["gauss-fic", "paper-wfic"])
+@pytest.mark.parametrize("case", ["gauss-fic", "paper-wfic", "ar-fic"])
 def test_dask_fit_equals_local_fit(client, tmp_path, case):
     path, truth, n, T, criterion, K = CASES[case]
     model = fd.load_model(path)

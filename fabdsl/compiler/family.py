@@ -85,6 +85,16 @@ class CompiledFamily:
                                    self.input_symbols[sym].symbols.index(sym))
                                   for sym in self.covariates]
         self._covariate_vars = [self.input_symbols[sym] for sym in self.covariates]
+        # each input's weighted mean per state, where a closed-form M-step centres it;
+        # named apart from every symbol of the density (a coefficient may be c_u)
+        taken = {str(sym) for sym in self.expr.free_symbols}
+        self.input_centres = []
+        for sym in self.covariates:
+            name = f"c_{sym}"
+            while name in taken:
+                name += "_"
+            taken.add(name)
+            self.input_centres.append(sp.Symbol(name, real=True))
         if self.covariates and space.dim is not None:
             raise ModelError(
                 f"{where}: {family.name} on the vector space {space.describe()} uses the "
@@ -432,10 +442,10 @@ class CompiledFamily:
             names = ", ".join(p.name for p in self.free if p.shared)
             return JointNumericalMStep(
                 self, reason=f"{names} shared across states: one optimisation over all states")
-        if self.covariates:  # statistics of the value alone cannot summarise the inputs
-            inputs = ", ".join(map(str, self.covariates))
-            return NumericalMStep(self, reason=f"the parameters depend on the inputs {inputs}")
-        key = repr((sp.srepr(self.expr), [(p.name, p.constraint.name, p.size) for p in self.free]))
+        # with inputs the statistics are sums over the value and the inputs together
+        # (sum w u x for a regression): the same derivation, the inputs being data to it
+        key = repr((sp.srepr(self.expr), [(p.name, p.constraint.name, p.size) for p in self.free],
+                    [str(d) for d in self.input_centres]))
         solved = cache.load(key)
         if solved is None:
             solved = self._solve()
@@ -453,14 +463,20 @@ class CompiledFamily:
         c that cancel numerically, so the centred form is kept only if it needs no more
         statistics than the raw one.
         """
+        # with inputs, as polynomials (`derive_closed_form`); families without keep the
+        # form their cached roots were derived in
+        poly = bool(self.covariates)
         try:
-            raw = (*derive_closed_form(self.expr, self.free), False)
+            raw = (*derive_closed_form(self.expr, self.free, polynomial=poly), False)
         except NoClosedFormError as exc:
             raw = str(exc)
         if self.family.support != "real":  # centring is exact only for continuous data
             return raw
         try:
-            centred = (*derive_closed_form(self.expr, self.free, self.x, self.centre), True)
+            centred = (*derive_closed_form(
+                self.expr, self.free, self.x, self.centre, polynomial=poly,
+                input_centres=tuple(zip(self.covariates, self.input_centres, strict=True))),
+                True)
         except NoClosedFormError:
             return raw
         if isinstance(raw, str) or len(centred[0]) <= len(raw[0]):
@@ -632,7 +648,10 @@ class CompiledFamily:
         if self.mstep is not None and self.mstep.kind == "closed-form":
             if self.mstep.centred:
                 lines.append("    (on centred data: x is the value minus c, the state's "
-                             "weighted mean)")
+                             "weighted mean"
+                             + "".join(f"; {u} is the input minus {d}, its weighted mean"
+                                       for u, d in zip(self.covariates, self.input_centres,
+                                                       strict=True)) + ")")
             for h, S in zip(self.mstep.stats, self.mstep.S, strict=True):
                 lines.append(f"    statistic {S} = sum w * ({h})")
             names = [str(sym) for sym in self.param_symbols]

@@ -384,6 +384,10 @@ def fused_functions(fam) -> FusedFamily:
             + (f" ({reason})" if reason else "")
             + "; the fused kernel reduces posteriors to closed-form statistics only"
         )
+    if getattr(fam, "covariates", None):
+        raise NotFusableError(
+            f"{where}: {fam.family.name} uses the inputs "
+            f"{', '.join(map(str, fam.covariates))}; the fused kernel reads the value alone")
     known = _by_family.get(fam)
     if known is not None:
         return known

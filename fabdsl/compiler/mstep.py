@@ -26,18 +26,25 @@ from .symbolic import NoClosedFormError, broadcast, lambdify, split_statistics
 
 
 def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
-                       centre: sp.Symbol | None = None) -> tuple:
+                       centre: sp.Symbol | None = None, polynomial: bool = False,
+                       input_centres: tuple = ()) -> tuple:
     """Solve the weighted stationary equations; returns ``(stats, S, objective, roots)``.
 
     With `centre`, the data symbol `x` stands for x - centre in the statistics, and the
-    roots may use `centre`. Raises `NoClosedFormError` with the reason when no usable root
-    exists.
+    roots may use `centre`; each ``(u, d)`` of `input_centres` does the same for an input
+    u. With `polynomial`, each equation is replaced by its numerator:
+    a regression's equations (b, phi and a scale over sums of the value and an input) took
+    sympy minutes as rational functions and 0.2 s as polynomials. A root that only clears
+    a denominator (a zero scale) is then among the roots, and is dropped at run time by
+    `ClosedFormMStep.solve` (infeasible, or its objective not finite). Raises
+    `NoClosedFormError` with the reason when no usable root exists.
     """
     symbols = [sym for p in free for sym in p.symbols]
     known = []
     if centre is not None:
-        expr = expr.subs(x, x + centre)
-        known = [centre]
+        shifts = {x: x + centre, **{u: u + d for u, d in input_centres}}
+        expr = expr.xreplace(shifts)
+        known = [centre, *(d for _, d in input_centres)]
     stats, coefs = split_statistics(expr, symbols + known)
     S = sp.symbols(f"S0:{len(stats)}", real=True)
     objective = sum((g * Sm for g, Sm in zip(coefs, S, strict=True)), sp.Integer(0))
@@ -50,6 +57,8 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
             unknowns.append(mu)
         else:
             equations += [sp.diff(objective, sym) for sym in p.symbols]
+    if polynomial:
+        equations = [sp.numer(sp.together(e)) for e in equations]
     try:
         solutions = sp.solve(equations, unknowns, dict=True)
     except (NotImplementedError, ValueError) as exc:
@@ -77,15 +86,22 @@ class ClosedFormMStep:
         self.stats, self.S, self.objective, self.roots = stats, S, objective, roots
         self.centred = centred
         x, s, c = fam.x, fam.s, fam.centre
+        # inputs the log-density uses ride as the rows' trailing columns (family.py's
+        # `data_function`): a statistic such as sum w u x is one of the value and an input.
+        # Centred statistics centre them too, each at its own weighted mean d per state:
+        # raw sums of an input whose mean is 10^4 of its spread lost 8 digits of a slope
+        self._inputs = list(getattr(fam, "covariates", ()))
+        d = list(getattr(fam, "input_centres", ()))
+        data = {x, *self._inputs}
         # (function, uses the state value, uses the data) of each statistic
-        self._stat_fns = [(lambdify([x, s], h), s in h.free_symbols, x in h.free_symbols)
-                          for h in stats]
-        self._root_fns = [lambdify([*S, s, c], list(root)) for root in roots]
-        self._objective_fn = lambdify([*S, s, c, *fam.param_symbols], objective)
+        self._stat_fns = [(lambdify([x, s, *self._inputs], h), s in h.free_symbols,
+                           bool(h.free_symbols & data)) for h in stats]
+        self._root_fns = [lambdify([*S, s, c, *d], list(root)) for root in roots]
+        self._objective_fn = lambdify([*S, s, c, *d, *fam.param_symbols], objective)
 
     def partial(self, name: str, x, weights, values, *args):
         """A sum over the rows of `x` that `solve` asks for (see `LocalRows`)."""
-        if name == "centres":
+        if name == "centres":  # of the value columns and the trailing inputs
             return column_sums(weights), weights.T @ x
         if name == "statistics":
             return self.statistics(x, weights, values, *args)
@@ -105,9 +121,17 @@ class ClosedFormMStep:
             return [None if ps[0] is None else np.sum(ps, axis=0)
                     for ps in zip(*parts, strict=True)]
         N, K = weights.shape
-        width = x.shape[1]
+        width = self.fam.width
         shape = (K, N, width)  # state-major: numpy's inner loops run over the rows
-        y = x[None] - centres[:, None, :] if self.centred else x[None]
+        x, inputs = x[:, :width], [x[:, width + j : width + j + 1]
+                                   for j in range(len(self._inputs))]
+        if self.centred:  # centres (K, width + inputs): the value's, then each input's
+            y = x[None] - centres[:, None, :width]
+            inputs = [u[None] - centres[:, None, width + j : width + j + 1]
+                      for j, u in enumerate(inputs)]
+        else:
+            y = x[None]
+            inputs = [u[None] for u in inputs]
         total = None
         by_state = None  # weights (K, 1, N), state-major like h
         out = []
@@ -117,9 +141,9 @@ class ClosedFormMStep:
                     out.append(None)
                     continue
                 total = column_sums(weights) if total is None else total
-                out.append(broadcast(fn(0.0, values[:, None]), (K, width)) * total[:, None])
+                out.append(self._without_data(fn, values) * total[:, None])
             elif uses_state or self.centred:
-                h = broadcast(fn(y, values[:, None, None]), shape)
+                h = broadcast(fn(y, values[:, None, None], *inputs), shape)
                 if by_state is None:
                     # one transposed copy for all such statistics, then a BLAS product per
                     # state: 2.5 times faster than einsum over the (N, K) weights' strides
@@ -127,24 +151,30 @@ class ClosedFormMStep:
                     by_state = np.ascontiguousarray(weights.T)[:, None, :]
                 out.append(np.matmul(by_state, h)[:, 0, :])
             else:
-                h = broadcast(fn(x, 0.0), (N, width))
+                h = broadcast(fn(x, 0.0, *(u[0] for u in inputs)), (N, width))
                 out.append(weights.T @ h)
         return out
+
+    def _without_data(self, fn, values) -> np.ndarray:
+        """(K, width) statistic h(v_k) of one that reads neither the value nor an input."""
+        return broadcast(fn(0.0, values[:, None], *[0.0] * len(self._inputs)),
+                         (len(values), self.fam.width))
 
     def solve(self, reduce, values, previous, floor):
         """Per state, the best root after projection onto the constraints.
 
         A maximum on the boundary (an unseen category, a zero variance) makes the raw root
         infeasible or its objective NaN (0 log 0); projecting it (probability floor,
-        scale floor) gives the admissible point the M-step should return. A state whose
+        scale floor) gives the admissible point the M-step should return. A root the
+        projection leaves unchanged is preferred to one it moves. A state whose
         root is undefined (no weight at all: 0 / 0 in a real parameter) keeps its previous
         parameters. `reduce(name, *args)` gives the sums of `partial` over all the data.
         """
         fam = self.fam
         K = len(values)
         shape = (K, fam.width)
-        centres = np.zeros(shape)
-        if self.centred:  # each state's weighted mean
+        centres = np.zeros((K, fam.width + len(self._inputs)))
+        if self.centred:  # each state's weighted means (of the value, then of each input)
             total, wx = reduce("centres")
             with np.errstate(invalid="ignore", divide="ignore"):
                 centres = np.where(total[:, None] > 0,
@@ -152,24 +182,35 @@ class ClosedFormMStep:
             # the statistics without the data come from `total` here: the parts do not sum
             # the weights a second time
             S_vals = reduce("statistics", centres, False)
-            S_vals = [broadcast(fn(0.0, values[:, None]), shape) * total[:, None]
-                      if S is None else S
+            S_vals = [self._without_data(fn, values) * total[:, None] if S is None else S
                       for S, (fn, _, _) in zip(S_vals, self._stat_fns, strict=True)]
         else:
             S_vals = reduce("statistics", centres)
         sv = values[:, None]
+        # the roots' centres: the value's (K, width), then each input's (K, 1)
+        at = [centres[:, : fam.width]] + [centres[:, fam.width + j : fam.width + j + 1]
+                                          for j in range(len(self._inputs))]
         floor = np.broadcast_to(np.asarray(floor, dtype=float), shape)  # once, not per root
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
+        best_inside = np.zeros(shape, dtype=bool)
         with np.errstate(all="ignore"):
             for root_fn in self._root_fns:
-                raw = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv, centres)]
+                raw = [broadcast(v, shape).astype(float) for v in root_fn(*S_vals, sv, *at)]
                 cand = fam.symbol_arrays(fam.project(fam.params_from_symbols(raw), floor))
                 ok = functools.reduce(operator.and_, [np.isfinite(c) for c in cand])
-                obj = broadcast(self._objective_fn(*S_vals, sv, centres, *cand), shape)
-                take = ok & np.isfinite(obj) & (obj > best_obj)
+                # a root the projection leaves as it is (admissible, a stationary point)
+                # beats one it moved, whatever their objectives say: the objective is the
+                # statistics' expansion, whose terms cancel where the data sit far from 0
+                # (a regression on an input near 10^6 rated a scale at its floor highest)
+                inside = functools.reduce(operator.and_, [c == r for c, r in
+                                                          zip(cand, raw, strict=True)])
+                obj = broadcast(self._objective_fn(*S_vals, sv, *at, *cand), shape)
+                take = ok & np.isfinite(obj) & (
+                    (inside & ~best_inside) | ((inside == best_inside) & (obj > best_obj)))
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)
+                best_inside = np.where(take, inside, best_inside)
         return fam.project(fam.params_from_symbols(best), floor)
 
 

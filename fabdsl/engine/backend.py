@@ -45,7 +45,7 @@ def fusable(problem) -> str | None:
     refused = [e.role for e in problem.emissions if e.nested or not e.fusable()]
     if refused:
         return (f"the {' and '.join(refused)} family needs a closed-form M-step (or no free "
-                f"parameters) and a log-density numba can evaluate")
+                f"parameters), no inputs, and a log-density numba can evaluate")
     return None
 
 

@@ -60,7 +60,9 @@ def coef(names: str) -> Coefficient | tuple[Coefficient, ...]:
     ``b0, b1 = fd.coef("b0 b1")`` gives two symbols; a family parameter bound to an
     expression of them and of declared inputs (``fd.Bernoulli(p=fd.sigmoid(b0 + b1*u))``)
     has each coefficient estimated per hidden state (one free parameter each in the
-    penalty), by a numerical weighted-ML M-step with the gradient sympy derives.
+    penalty), by the weighted-ML M-step sympy derives: closed-form where it solves the
+    stationary equations (a Normal whose loc is linear in the coefficients), else
+    numerical with the gradient it derives.
 
     Parameters
     ----------
