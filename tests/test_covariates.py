@@ -221,6 +221,31 @@ def test_a_regression_on_inputs_has_a_closed_form_mstep():
         fused_functions(fam)
 
 
+
+def test_a_polynomial_regression_is_solved_block_by_block():
+    """loc = b0 + b1 u + b2 u^2: the coefficients' equations (free of the scale) are solved
+    first, then the scale's; the roots are weighted least squares on [1, u, u^2]."""
+    m = fd.Model("quadratic", states=2)
+    y = m.observation(fd.Real())
+    u = m.input("u", fd.Real())
+    b0, b1, b2 = fd.coef("b0 b1 b2")
+    m.observe(y, fd.Normal(loc=b0 + b1 * u + b2 * u**2, scale=fd.free(fd.positive)))
+    fam = compile_model(m).observation
+    assert fam.mstep.kind == "closed-form"
+    rng = np.random.default_rng(7)
+    N = 200
+    uu = rng.normal(2.0, 1.5, size=N)
+    yy = 0.5 - uu + 0.3 * uu**2 + rng.normal(scale=0.4, size=N)
+    w = _weighted(rng, N)
+    got = fam.fit(np.c_[yy, uu], w, np.array([1.0, 2.0]), None, np.full(1, 1e-6))
+    Z = np.c_[np.ones(N), uu, uu**2]
+    for k in range(2):
+        beta = np.linalg.solve(Z.T @ (w[:, k, None] * Z), Z.T @ (w[:, k] * yy))
+        sd = np.sqrt(np.sum(w[:, k] * (yy - Z @ beta) ** 2) / w[:, k].sum())
+        np.testing.assert_allclose([got[n][k, 0] for n in ("b0", "b1", "b2", "scale")],
+                                   [*beta, sd], rtol=1e-8)
+
+
 @functools.cache
 def _regression_family():
     return compile_model(regression_model()).observation  # once: 1 s, not per example

@@ -57,10 +57,11 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
             unknowns.append(mu)
         else:
             equations += [sp.diff(objective, sym) for sym in p.symbols]
-    if polynomial:
-        equations = [sp.numer(sp.together(e)) for e in equations]
     try:
-        solutions = sp.solve(equations, unknowns, dict=True)
+        if polynomial:
+            solutions = _solve_in_blocks([_numerator(e) for e in equations], unknowns)
+        else:
+            solutions = sp.solve(equations, unknowns, dict=True)
     except (NotImplementedError, ValueError) as exc:
         raise NoClosedFormError(f"sympy could not solve the stationary equations: {exc}") from None
     roots = []
@@ -74,6 +75,34 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
     if not roots:
         raise NoClosedFormError("the stationary equations have no explicit root")
     return stats, S, objective, roots
+
+
+def _numerator(expr: sp.Expr) -> sp.Expr:
+    return sp.numer(sp.together(expr))
+
+
+def _solve_in_blocks(equations: list, unknowns: list) -> list[dict]:
+    """`sp.solve` of a polynomial system, a block of equations in fewer unknowns first.
+
+    A regression's equations in its coefficients do not hold the scale: solved first (a
+    linear system), they leave one equation in the scale. As one system, sympy's
+    Groebner bases took 12 s for loc = b0 + b1 u + b2 u^2 and 250 s for b0 + b1 u v."""
+    present = [e.free_symbols & set(unknowns) for e in equations]
+    for u in unknowns:
+        block = [i for i, f in enumerate(present) if u not in f]
+        inner = set().union(*(present[i] for i in block)) if block else set()
+        if not block or len(block) == len(equations) or len(inner) != len(block):
+            continue
+        first = _solve_in_blocks([equations[i] for i in block],
+                                 [v for v in unknowns if v in inner])
+        rest = [e for i, e in enumerate(equations) if i not in block]
+        later = [v for v in unknowns if v not in inner]
+        out = []
+        for sol in first:
+            for tail in _solve_in_blocks([_numerator(e.xreplace(sol)) for e in rest], later):
+                out.append({**sol, **tail})
+        return out
+    return sp.solve(equations, unknowns, dict=True)
 
 
 class ClosedFormMStep:
