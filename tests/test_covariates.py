@@ -259,8 +259,9 @@ def test_the_closed_form_regression_is_weighted_least_squares_at_any_offset(
         offset, spread, slope, noise, N, seed):
     """Against least squares on inputs centred at their weighted mean, and at least as high
     a weighted likelihood as the L-BFGS M-step reaches. The roots centre the value and
-    the input per state: on raw sums, an input whose mean is 10^4 times its spread lost
-    8 digits of the slope, and at 10^6 all of them."""
+    the input per state: on raw sums of the input, the slope was off by 4e-8 relative at
+    an offset of 10^4 times its spread and by 4e-5 at 10^6; a root at the scale's floor
+    won at 10^6 before roots inside the constraints were preferred."""
     from fabdsl.compiler.family import LocalRows
     from fabdsl.compiler.mstep import NumericalMStep
 
