@@ -43,7 +43,7 @@ def derive_closed_form(expr: sp.Expr, free, x: sp.Symbol | None = None,
     known = []
     if centre is not None:
         shifts = {x: x + centre, **{u: u + d for u, d in input_centres}}
-        expr = expr.xreplace(shifts)
+        expr = expr.subs(shifts)  # as before inputs: subs, whose roots the cache holds
         known = [centre, *(d for _, d in input_centres)]
     stats, coefs = split_statistics(expr, symbols + known)
     S = sp.symbols(f"S0:{len(stats)}", real=True)
