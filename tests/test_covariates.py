@@ -246,6 +246,26 @@ def test_a_polynomial_regression_is_solved_block_by_block():
                                    [*beta, sd], rtol=1e-8)
 
 
+
+def test_an_input_constant_within_a_state_falls_back_to_lbfgs():
+    """A constant input makes the regression's design singular: every root is 0 / 0. The
+    state then gets the L-BFGS M-step (which reaches a point of the ridge: the weighted
+    mean and sd), not its previous parameters, which the closed form kept: a fit on such
+    data stayed at its start (criterion -81.41 against -75.63)."""
+    fam = compile_model(regression_model()).observation
+    rng = np.random.default_rng(0)
+    N = 100
+    y = 2.0 + rng.normal(scale=0.5, size=N)
+    w = _weighted(rng, N)
+    start = {"b0": np.zeros((2, 1)), "b1": np.zeros((2, 1)), "scale": np.ones((2, 1))}
+    got = fam.fit(np.c_[y, np.full(N, 5.0)], w, np.array([1.0, 2.0]), start, np.full(1, 1e-6))
+    for k in range(2):
+        mean = np.sum(w[:, k] * y) / w[:, k].sum()
+        sd = np.sqrt(np.sum(w[:, k] * (y - mean) ** 2) / w[:, k].sum())
+        np.testing.assert_allclose(got["b0"][k, 0] + 5.0 * got["b1"][k, 0], mean, rtol=1e-7)
+        np.testing.assert_allclose(got["scale"][k, 0], sd, rtol=1e-7)
+
+
 @functools.cache
 def _regression_family():
     return compile_model(regression_model()).observation  # once: 1 s, not per example

@@ -134,7 +134,15 @@ class ClosedFormMStep:
             return column_sums(weights), weights.T @ x
         if name == "statistics":
             return self.statistics(x, weights, values, *args)
+        if name in ("total", "objective"):  # the fallback's sums (`_fallback`)
+            return self._fallback.partial(name, x, weights, values, *args)
         raise ValueError(f"closed-form M-step: unknown sum {name!r}")
+
+    @functools.cached_property
+    def _fallback(self) -> NumericalMStep:
+        """L-BFGS for a state with weight whose roots are all undefined: a regression whose
+        input is constant within the state (its design is singular: 0 / 0 in the slope)."""
+        return NumericalMStep(self.fam, reason="no finite root")
 
     def statistics(self, x, weights, values, centres=None, data_free: bool = True,
                    chunk: int = 2**16):
@@ -219,6 +227,7 @@ class ClosedFormMStep:
         # the roots' centres: the value's (K, width), then each input's (K, 1)
         at = [centres[:, : fam.width]] + [centres[:, fam.width + j : fam.width + j + 1]
                                           for j in range(len(self._inputs))]
+        given_floor = floor  # as the family's constraints take it, for the fallback
         floor = np.broadcast_to(np.asarray(floor, dtype=float), shape)  # once, not per root
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
@@ -240,7 +249,20 @@ class ClosedFormMStep:
                 best = [np.where(take, c, b) for c, b in zip(cand, best, strict=True)]
                 best_obj = np.where(take, obj, best_obj)
                 best_inside = np.where(take, inside, best_inside)
-        return fam.project(fam.params_from_symbols(best), floor)
+        out = fam.project(fam.params_from_symbols(best), floor)
+        # only with inputs can a state with weight have no finite root (a singular design);
+        # without, an undefined root means no weight, and the previous parameters stay
+        stuck = ~np.isfinite(best_obj).all(axis=1)
+        if self._inputs and stuck.any():
+            totals = reduce("total")
+            out = {name: np.array(v, dtype=float) for name, v in out.items()}
+            for k in np.flatnonzero(stuck & (totals > 0)):
+                row = {name: v[k : k + 1] for name, v in out.items()}
+                for name, v in self._fallback._fit_state(reduce, k, totals[k], row,
+                                                         given_floor).items():
+                    out[name][k] = v[0]
+            out = fam.project(out, floor)
+        return out
 
 
 class NumericalMStep:
