@@ -335,9 +335,10 @@ def _acts_and_rewards(model, file: str, no_action: str, no_reward: str) -> None:
     if model.policy is None:
         raise FabdslError(f"evaluate: {file} declares no action{no_action}")
     if model.reward_kind != "expression":
-        raise FabdslError(f"evaluate: {file} declares no reward expression "
-                          f"({model.reward_kind} rewards){no_reward}: declare "
-                          f"model.reward(expression)")
+        declared = ("only the data's recorded rewards" if model.reward_kind == "recorded"
+                    else "only the data's recorded rewards, if any")
+        raise FabdslError(f"evaluate: {file} declares no reward expression ({declared})"
+                          f"{no_reward}: declare model.reward(expression)")
 
 
 def run_evaluate_offline(args) -> int:

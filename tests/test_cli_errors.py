@@ -401,7 +401,7 @@ def test_an_output_named_for_another_format_is_refused(capsys, tmp_path, synthet
 @pytest.mark.parametrize("declaration, fault", [
     ("", "declares no action"),  # an HMM: nothing to judge
     ("a = model.action(fd.Real())\nmodel.act(a, fd.Normal(loc=fd.free(), scale=1))\n",
-     "declares no reward expression"),  # a policy, but no reward to simulate
+     "declares no reward expression (only the data's recorded rewards, if any)"),
 ])
 def test_evaluate_from_logs_names_the_model_file_that_cannot_be_judged(
         capsys, tmp_path, declaration, fault):
