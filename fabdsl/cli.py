@@ -431,7 +431,7 @@ def _values(values) -> str:
 
 
 def run_plot(args) -> int:
-    from . import api, plot  # matplotlib only when plotting
+    from . import api, persist, plot  # matplotlib only when plotting
 
     result = api.read_result(args.result)
     truth = api.read_result(args.truth, what="truth file") if args.truth else None
@@ -448,10 +448,8 @@ def run_plot(args) -> int:
     inputs = [("result file", args.result), ("truth file", args.truth),
               ("data file", args.data), ("model file", args.model)]
     model = api.load_model(args.model) if args.model else None
-    if model is not None:
-        from .agent import check_fitted_with
-
-        check_fitted_with(model, result, f"result file {args.result}", "plot")
+    # the model's figures share one fit, checked against the model (and its version) once
+    fitted = persist.load_result(args.result, model, what="plot") if model else None
     data = None
     if args.data is not None:  # read once for every figure, and the sequence checked
         data = api.load_data(args.data, model)
@@ -461,16 +459,13 @@ def run_plot(args) -> int:
     malformed = _Malformed(f"result file {args.result}" + (f" or truth file {args.truth}"
                                                            if args.truth else ""))
     with malformed:  # which figures there are depends on the file's fields too
-        drawings = _plot_drawings(plot, result, truth, model, data, args.sequence)
+        drawings = _plot_drawings(plot, result, truth, fitted, data, args.sequence)
     for name, _ in drawings:
         check_target(out / name, "figure", inputs)
     plot._matplotlib()  # the install hint before any work
     # every figure drawn and rendered before any is written: a field that breaks the
     # last one (an absurd value breaks matplotlib's ticks at rendering) leaves no file
-    with malformed, warnings.catch_warnings():
-        # each figure of the model decodes the result anew; its version was checked above
-        warnings.filterwarnings("ignore", "parameters was fitted with another version",
-                                FabdslWarning)
+    with malformed:
         rendered = [(plot.render_png(draw()), out / name) for name, draw in drawings]
     for png, path in rendered:
         plot.write_png(png, path, inputs=inputs)
@@ -478,9 +473,10 @@ def run_plot(args) -> int:
     return 0
 
 
-def _plot_drawings(plot, result: dict, truth, model, data, i: int) -> list:
+def _plot_drawings(plot, result: dict, truth, fitted, data, i: int) -> list:
     """(file name, function returning the figure) of every figure `plot` draws: the trace
-    and the transitions always; with the model, each state's policy and observation
+    and the transitions always; with the fit (`fitted`, the result read with its model),
+    each state's policy and observation
     densities from the compiled log-densities (any family), else the policy from the
     file's loc and scale where it has them; with data, the smoothed posterior of one
     sequence and, for a model with actions, the agent's filtered belief."""
@@ -493,7 +489,8 @@ def _plot_drawings(plot, result: dict, truth, model, data, i: int) -> list:
 
     out = [("trace.png", on_axes(lambda ax: plot.plot_trace(result, ax=ax))),
            ("transitions.png", lambda: plot.plot_transitions(result))]
-    if model is not None:
+    if fitted is not None:
+        model = fitted.model
         for name, role, fam in (("policies.png", "policy", model.policy),
                                 ("observations.png", "observation", model.observation)):
             if fam is None:
@@ -503,7 +500,7 @@ def _plot_drawings(plot, result: dict, truth, model, data, i: int) -> list:
                 print(f"no {name}: the {role} family is not drawn: {reason}")
                 continue
             out.append((name, on_axes(lambda ax, role=role: plot.plot_densities(
-                result, role, model, truth, ax=ax))))
+                fitted, role, truth=truth, ax=ax))))
     elif any("loc" in (s.get("policy") or {}) or "components" in (s.get("policy") or {})
              for s in result.get("states", [])):
         out.append(("policies.png", on_axes(lambda ax: plot.plot_policies(result, truth,
@@ -512,11 +509,9 @@ def _plot_drawings(plot, result: dict, truth, model, data, i: int) -> list:
         print("no policies.png: the result has no Normal or Laplace policy to draw from the "
               "file alone; give --model MODEL to draw any family's densities")
     if data is not None:
-        out.append(("posterior.png", lambda: plot.plot_posterior(result, data, i=i,
-                                                                 model=model)))
-        if model.policy is not None:
-            out.append(("sequence.png", lambda: plot.plot_sequence(result, data, i=i,
-                                                                   model=model)))
+        out.append(("posterior.png", lambda: plot.plot_posterior(fitted, data, i=i)))
+        if fitted.model.policy is not None:
+            out.append(("sequence.png", lambda: plot.plot_sequence(fitted, data, i=i)))
     return out
 
 

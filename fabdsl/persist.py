@@ -58,7 +58,7 @@ def rebuild_model(reference):
         return _REBUILT[digest]
 
 
-def load_result(path_or_dict, model):
+def load_result(path_or_dict, model, *, what: str = "result"):
     """A `FitResult` from a result file (or its JSON object), for the model it was fitted
     with.
 
@@ -75,6 +75,8 @@ def load_result(path_or_dict, model):
         The model it was fitted with: a model file path, an `fd.Model` or a compiled
         model. Another model is an error, another version of the same model (its source
         hash differs) a warning.
+    what
+        Who reads the result with `model`, as the error names it ("the plot's model").
 
     Returns
     -------
@@ -102,7 +104,7 @@ def load_result(path_or_dict, model):
             f"parameter file use fd.Decoder(model, path), which decodes with its parameters")
     _check_fields(obj, label)
     compiled = load_model(model)
-    check_fitted_with(compiled, obj, label, "result")
+    check_fitted_with(compiled, obj, label, what)
     states, params = params_from_json(compiled, obj, label)
     rows = obj["states"]
     occupancy = np.array([float(r["occupancy"]) for r in rows])

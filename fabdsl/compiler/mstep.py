@@ -90,8 +90,10 @@ def _solve_in_blocks(equations: list, unknowns: list) -> list[dict]:
     present = [e.free_symbols & set(unknowns) for e in equations]
     for u in unknowns:
         block = [i for i, f in enumerate(present) if u not in f]
-        inner = set().union(*(present[i] for i in block)) if block else set()
-        if not block or len(block) == len(equations) or len(inner) != len(block):
+        if not block or len(block) == len(equations):
+            continue
+        inner = set().union(*(present[i] for i in block))
+        if len(inner) != len(block):  # not a square subsystem
             continue
         first = _solve_in_blocks([equations[i] for i in block],
                                  [v for v in unknowns if v in inner])
@@ -162,13 +164,15 @@ class ClosedFormMStep:
         shape = (K, N, width)  # state-major: numpy's inner loops run over the rows
         x, inputs = x[:, :width], [x[:, width + j : width + j + 1]
                                    for j in range(len(self._inputs))]
-        if self.centred:  # centres (K, width + inputs): the value's, then each input's
+        # state-major (K or 1, N, ...) copies; centres (K, width + inputs) hold the value's
+        # centre, then each input's
+        if self.centred:
             y = x[None] - centres[:, None, :width]
-            inputs = [u[None] - centres[:, None, width + j : width + j + 1]
-                      for j, u in enumerate(inputs)]
+            by_state_inputs = [u[None] - centres[:, None, width + j : width + j + 1]
+                               for j, u in enumerate(inputs)]
         else:
             y = x[None]
-            inputs = [u[None] for u in inputs]
+            by_state_inputs = [u[None] for u in inputs]
         total = None
         by_state = None  # weights (K, 1, N), state-major like h
         out = []
@@ -180,7 +184,7 @@ class ClosedFormMStep:
                 total = column_sums(weights) if total is None else total
                 out.append(self._without_data(fn, values) * total[:, None])
             elif uses_state or self.centred:
-                h = broadcast(fn(y, values[:, None, None], *inputs), shape)
+                h = broadcast(fn(y, values[:, None, None], *by_state_inputs), shape)
                 if by_state is None:
                     # one transposed copy for all such statistics, then a BLAS product per
                     # state: 2.5 times faster than einsum over the (N, K) weights' strides
@@ -188,7 +192,7 @@ class ClosedFormMStep:
                     by_state = np.ascontiguousarray(weights.T)[:, None, :]
                 out.append(np.matmul(by_state, h)[:, 0, :])
             else:
-                h = broadcast(fn(x, 0.0, *(u[0] for u in inputs)), (N, width))
+                h = broadcast(fn(x, 0.0, *inputs), (N, width))
                 out.append(weights.T @ h)
         return out
 
@@ -227,7 +231,7 @@ class ClosedFormMStep:
         # the roots' centres: the value's (K, width), then each input's (K, 1)
         at = [centres[:, : fam.width]] + [centres[:, fam.width + j : fam.width + j + 1]
                                           for j in range(len(self._inputs))]
-        given_floor = floor  # as the family's constraints take it, for the fallback
+        given = floor  # as the family's constraints take it, for the fallback
         floor = np.broadcast_to(np.asarray(floor, dtype=float), shape)  # once, not per root
         best = [np.array(a, dtype=float) for a in fam.symbol_arrays(previous)]
         best_obj = np.full(shape, -np.inf)
@@ -250,18 +254,13 @@ class ClosedFormMStep:
                 best_obj = np.where(take, obj, best_obj)
                 best_inside = np.where(take, inside, best_inside)
         out = fam.project(fam.params_from_symbols(best), floor)
-        # only with inputs can a state with weight have no finite root (a singular design);
-        # without, an undefined root means no weight, and the previous parameters stay
-        stuck = ~np.isfinite(best_obj).all(axis=1)
-        if self._inputs and stuck.any():
-            totals = reduce("total")
-            out = {name: np.array(v, dtype=float) for name, v in out.items()}
-            for k in np.flatnonzero(stuck & (totals > 0)):
-                row = {name: v[k : k + 1] for name, v in out.items()}
-                for name, v in self._fallback._fit_state(reduce, k, totals[k], row,
-                                                         given_floor).items():
-                    out[name][k] = v[0]
-            out = fam.project(out, floor)
+        if self._inputs:
+            # only with inputs can a state with weight have no finite root (a singular
+            # design); without, an undefined root means no weight, and the previous
+            # parameters stay
+            stuck = ~np.isfinite(best_obj).all(axis=1)
+            if stuck.any():
+                out = self._fallback.solve(reduce, values, out, given, only=stuck)
         return out
 
 
@@ -326,17 +325,18 @@ class NumericalMStep:
                      for g in self._grad_fn(xb, sb, *args)]
         return f, grads
 
-    def solve(self, reduce, values, previous, floor):
+    def solve(self, reduce, values, previous, floor, only: np.ndarray | None = None):
         """One L-BFGS run per state: the objective separates, and a state that stalls on a
         kink (|x - loc|) must not stop the others. `reduce(name, *args)` gives the sums of
-        `partial` over all the data."""
+        `partial` over all the data. With `only` (K,) bool, the other states keep
+        `previous`."""
         fam = self.fam
         start = fam.project(previous, floor)
         out = {name: np.array(v, dtype=float) for name, v in start.items()}
         totals = reduce("total")
         for k in range(len(values)):
-            if not totals[k] > 0:
-                continue  # no data: keep the previous parameters
+            if not totals[k] > 0 or (only is not None and not only[k]):
+                continue  # no data (or not asked for): keep the previous parameters
             row = {name: v[k : k + 1] for name, v in start.items()}
             fitted = self._fit_state(reduce, k, totals[k], row, floor)
             for name, v in fitted.items():
